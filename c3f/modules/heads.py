@@ -1,0 +1,113 @@
+"""The DCG value heads: utilities f^v, pairwise payoffs f^e and the optional state value (DCG-S)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from c3f.modules.graph import CoordinationGraph
+
+__all__ = ["PayoffHead", "StateValueHead", "UtilityHead", "mlp"]
+
+
+def mlp(in_features: int, hidden: Sequence[int], out_features: int) -> nn.Sequential:
+    """``Linear -> ReLU -> ... -> Linear``; with no hidden layer a single ``Linear`` (the reference's default)."""
+    sizes = [in_features, *hidden, out_features]
+    layers: list[nn.Module] = []
+    for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        if i:
+            layers.append(nn.ReLU())
+        layers.append(nn.Linear(fan_in, fan_out))
+    return nn.Sequential(*layers)
+
+
+class UtilityHead(nn.Module):
+    """f^v: per-agent action utilities from the history, ``[*, N, H] -> [*, N, A]``, shared by agents.
+
+    Examples:
+        >>> UtilityHead(8, 5)(torch.randn(2, 3, 8)).shape
+        torch.Size([2, 3, 5])
+    """
+
+    def __init__(self, hidden_size: int, n_actions: int, hidden_layers: Sequence[int] = ()) -> None:
+        super().__init__()
+        self.n_actions = n_actions
+        self.net = mlp(hidden_size, hidden_layers, n_actions)
+
+    def forward(self, history: torch.Tensor) -> torch.Tensor:
+        return self.net(history)
+
+
+class PayoffHead(nn.Module):
+    """f^e: symmetrised pairwise payoffs for the edges of a coordination graph, ``[*, N, H] -> [*, E, A, A]``.
+
+    For edge ``e = (i, j)`` the head evaluates one network on both orders and averages (eq. 2):
+    ``payoffs[e, a_i, a_j] = 1/2 [f(a_i, a_j | h_i, h_j) + f(a_j, a_i | h_j, h_i)]``. The second term is
+    transposed out of place: the reference's in-place ``transpose`` write aliases its own input
+    (reference/dcg.md, section 6).
+
+    With ``rank=K`` the network outputs ``K`` pairs of ``A``-vectors and
+    ``f(a_i, a_j) = sum_k left_k[a_i] * right_k[a_j]`` (low-rank DCG); otherwise all ``A * A`` values.
+
+    Args:
+        hidden_size: H.
+        n_actions: A.
+        graph: whose edges get payoffs; :attr:`graph` may be replaced by another graph (another
+            team size), since the parameters do not depend on it.
+        rank: None for full rank, else K >= 1.
+        hidden_layers: hidden sizes of the payoff MLP (reference: none).
+
+    Examples:
+        >>> head = PayoffHead(8, 5, CoordinationGraph.full(3))
+        >>> p = head(torch.randn(2, 3, 8))
+        >>> p.shape
+        torch.Size([2, 3, 5, 5])
+    """
+
+    def __init__(
+        self,
+        hidden_size: int,
+        n_actions: int,
+        graph: CoordinationGraph,
+        rank: int | None = None,
+        hidden_layers: Sequence[int] = (),
+    ) -> None:
+        super().__init__()
+        if rank is not None and (not isinstance(rank, int) or rank < 1):
+            raise ValueError(f"rank={rank!r}; expected None (full rank) or an int >= 1")
+        self.n_actions, self.rank, self.graph = n_actions, rank, graph
+        out = n_actions * n_actions if rank is None else 2 * rank * n_actions
+        self.net = mlp(2 * hidden_size, hidden_layers, out)
+
+    def forward(self, history: torch.Tensor) -> torch.Tensor:
+        ef = self.graph.edges_from.to(history.device)
+        et = self.graph.edges_to.to(history.device)
+        h_from, h_to = history[..., ef, :], history[..., et, :]
+        # Both orders through one network call: [2, *, E, 2H].
+        pairs = torch.stack([torch.cat([h_from, h_to], -1), torch.cat([h_to, h_from], -1)])
+        out = self.net(pairs)
+        a = self.n_actions
+        if self.rank is None:
+            f = out.unflatten(-1, (a, a))
+        else:
+            factors = out.unflatten(-1, (self.rank, 2, a))
+            f = torch.einsum("...ki,...kj->...ij", factors[..., 0, :], factors[..., 1, :])
+        return 0.5 * (f[0] + f[1].transpose(-1, -2))
+
+
+class StateValueHead(nn.Module):
+    """V(s) of DCG-S: a state-dependent bias added to the joint value, ``[*, S] -> [*, 1]``.
+
+    Examples:
+        >>> StateValueHead(6)(torch.randn(4, 6)).shape
+        torch.Size([4, 1])
+    """
+
+    def __init__(self, state_size: int, hidden_size: int = 32) -> None:
+        super().__init__()
+        self.net = mlp(state_size, [hidden_size], 1)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.net(state)

@@ -1,0 +1,453 @@
+"""The DCG TD loss of eq. (3): as plain-tensor functions and as a TorchRL ``LossModule``.
+
+The math lives in the plain-tensor functions (:func:`dcg_bootstrap_value`, :func:`dcg_td_loss`), so
+pymarl-style codebases can call them with their own tensors; :class:`DCGLoss` gathers the tensors
+from TensorDicts, runs the networks and calls the same functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.modules import set_recurrent_mode
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import ValueEstimators, default_value_kwargs, distance_loss
+from torchrl.objectives.value import TD0Estimator, TD1Estimator, TDLambdaEstimator
+
+from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
+from c3f.modules.maxplus import joint_q, max_plus
+from c3f.modules.network import DCGValueNetwork
+
+__all__ = ["DCGLoss", "dcg_bootstrap_value", "dcg_loss", "dcg_td_loss"]
+
+_LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
+
+
+def _step_shaped(name: str, value: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+    """Accepts ``[*B]`` or pymarl's ``[*B, 1]`` per-step tensors; returns ``[*B]``."""
+    if value.shape == batch:
+        return value
+    if value.shape == (*batch, 1):
+        return value.squeeze(-1)
+    raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {tuple(batch)} or {(*batch, 1)}")
+
+
+@torch.no_grad()
+def dcg_bootstrap_value(
+    next_utilities: torch.Tensor,
+    next_payoffs: torch.Tensor,
+    next_target_utilities: torch.Tensor,
+    next_target_payoffs: torch.Tensor,
+    graph: CoordinationGraph,
+    next_action_mask: torch.Tensor | None = None,
+    next_edge_mask: torch.Tensor | None = None,
+    next_target_state_value: torch.Tensor | None = None,
+    **max_plus_kwargs,
+) -> torch.Tensor:
+    """Double-Q bootstrap ``Q_target(tau', a*)`` with ``a* = max_plus(Q_online(tau', .))``.
+
+    The online network chooses the greedy joint action of the next step by max-plus; the target
+    network evaluates it (eq. 3's ``max_a Q``, as DCG's reference always does). No gradient flows.
+
+    Args:
+        next_utilities, next_payoffs: online ``[*B, n, A]``, ``[*B, E, A, A]`` at the next step.
+        next_target_utilities, next_target_payoffs: the target network's, same shapes.
+        graph: the coordination graph.
+        next_action_mask: bool ``[*B, n, A]`` available actions at the next step.
+        next_edge_mask: bool ``[*B, E]`` active edges at the next step.
+        next_target_state_value: optional DCG-S bias ``[*B]`` or ``[*B, 1]`` of the target network.
+        **max_plus_kwargs: ``iterations``, ``anytime``, ... of :func:`~c3f.modules.max_plus`.
+
+    Returns:
+        ``[*B]`` bootstrap values.
+
+    Examples:
+        >>> g = CoordinationGraph.full(2)
+        >>> u, p = torch.zeros(2, 2), torch.tensor([[[1.0, 0.0], [0.0, 2.0]]])
+        >>> dcg_bootstrap_value(u, p, u, 10 * p, g)  # online picks (1, 1); target values it 20
+        tensor(20.)
+    """
+    a_star = max_plus(
+        next_utilities, next_payoffs, graph, next_action_mask, next_edge_mask, **max_plus_kwargs
+    )
+    value = joint_q(next_target_utilities, next_target_payoffs, graph, a_star, next_edge_mask)
+    if next_target_state_value is not None:
+        value = value + _step_shaped("next_target_state_value", next_target_state_value, value.shape)
+    return value
+
+
+def dcg_td_loss(
+    q_taken: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    loss_function: str = "l2",
+) -> torch.Tensor:
+    """The masked mean TD loss ``sum(mask * d(Q, y)) / sum(mask)`` (pymarl's reduction).
+
+    Args:
+        q_taken: ``[*B]`` joint values of the taken actions.
+        target: ``[*B]`` TD targets (treated as constants).
+        mask: bool ``[*B]`` (or ``[*B, 1]``) of valid steps (False = padding), or None.
+        loss_function: ``"l2"`` (squared error, eq. 3), ``"smooth_l1"`` or ``"l1"``.
+
+    Examples:
+        >>> dcg_td_loss(torch.tensor([1.0, 5.0]), torch.tensor([3.0, 0.0]), torch.tensor([True, False]))
+        tensor(4.)
+    """
+    if loss_function not in _LOSS_FUNCTIONS:
+        raise ValueError(f"loss_function={loss_function!r}; expected one of {_LOSS_FUNCTIONS}")
+    target = _step_shaped("target", target, q_taken.shape)
+    distance = distance_loss(q_taken, target.detach(), loss_function)
+    if mask is None:
+        return distance.mean()
+    mask = _step_shaped("mask", mask, q_taken.shape)
+    if mask.dtype != torch.bool:
+        raise ValueError(f"mask has dtype {mask.dtype}; expected torch.bool")
+    return (distance * mask).sum() / mask.sum().clamp_min(1)
+
+
+def _unmask_padding(action_mask: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor | None:
+    # Padded steps carry all-False action masks; max-plus needs an available action everywhere,
+    # and their values are masked out of the loss anyway.
+    if action_mask is None or mask is None:
+        return action_mask
+    return action_mask | ~mask[..., None, None]
+
+
+def dcg_loss(
+    utilities: torch.Tensor,
+    payoffs: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    terminated: torch.Tensor,
+    next_utilities: torch.Tensor,
+    next_payoffs: torch.Tensor,
+    next_target_utilities: torch.Tensor,
+    next_target_payoffs: torch.Tensor,
+    graph: CoordinationGraph,
+    *,
+    gamma: float = 0.99,
+    mask: torch.Tensor | None = None,
+    next_action_mask: torch.Tensor | None = None,
+    edge_mask: torch.Tensor | None = None,
+    next_edge_mask: torch.Tensor | None = None,
+    state_value: torch.Tensor | None = None,
+    next_target_state_value: torch.Tensor | None = None,
+    loss_function: str = "l2",
+    **max_plus_kwargs,
+) -> torch.Tensor:
+    """The DCG TD loss of eq. (3) from plain tensors (for pymarl-style training code).
+
+    ``y_t = r_t + gamma * (1 - terminated_t) * Q_target(tau_{t+1}, a*)`` with the double-Q
+    ``a*`` of :func:`dcg_bootstrap_value`; loss = masked mean of ``(y_t - Q(tau_t, a_t))^2``. A time
+    limit is not terminal: pass ``terminated`` (not ``done``), so truncated steps bootstrap.
+
+    Args:
+        utilities, payoffs: online ``[*B, n, A]``, ``[*B, E, A, A]`` at the taken steps (with grad).
+        actions: int64 ``[*B, n]`` taken joint actions.
+        rewards: team rewards ``[*B]`` or ``[*B, 1]``.
+        terminated: bool ``[*B]`` or ``[*B, 1]``.
+        next_utilities, next_payoffs, next_target_utilities, next_target_payoffs: at the next
+            steps, from the online and the target network.
+        graph: the coordination graph.
+
+    Keyword Args:
+        gamma: discount in [0, 1].
+        mask: bool ``[*B]`` (or ``[*B, 1]``) valid steps; padded steps neither count nor need
+            available actions.
+        next_action_mask: bool ``[*B, n, A]``.
+        edge_mask, next_edge_mask: bool ``[*B, E]`` active edges.
+        state_value, next_target_state_value: optional DCG-S biases ``[*B]`` or ``[*B, 1]``.
+        loss_function: ``"l2"``, ``"smooth_l1"`` or ``"l1"``.
+        **max_plus_kwargs: passed to :func:`~c3f.modules.max_plus`.
+
+    Returns:
+        The scalar loss.
+
+    Examples:
+        >>> g = CoordinationGraph.full(2)
+        >>> u = torch.zeros(4, 2, 3, requires_grad=True)
+        >>> p = torch.zeros(4, 1, 3, 3, requires_grad=True)
+        >>> a = torch.zeros(4, 2, dtype=torch.long)
+        >>> z, zp = torch.zeros(4, 2, 3), torch.zeros(4, 1, 3, 3)
+        >>> loss = dcg_loss(u, p, a, torch.ones(4), torch.ones(4, dtype=torch.bool), z, zp, z, zp, g)
+        >>> loss.backward()
+        >>> loss.detach()
+        tensor(1.)
+    """
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
+    q_taken = joint_q(utilities, payoffs, graph, actions, edge_mask)
+    batch = q_taken.shape
+    if state_value is not None:
+        q_taken = q_taken + _step_shaped("state_value", state_value, batch)
+    rewards = _step_shaped("rewards", rewards, batch)
+    terminated = _step_shaped("terminated", terminated, batch)
+    if terminated.dtype != torch.bool:
+        raise ValueError(f"terminated has dtype {terminated.dtype}; expected torch.bool")
+    step_mask = None if mask is None else _step_shaped("mask", mask, batch)
+    next_value = dcg_bootstrap_value(
+        next_utilities,
+        next_payoffs,
+        next_target_utilities,
+        next_target_payoffs,
+        graph,
+        _unmask_padding(next_action_mask, step_mask),
+        next_edge_mask,
+        next_target_state_value,
+        **max_plus_kwargs,
+    )
+    target = rewards + gamma * (~terminated).to(next_value.dtype) * next_value
+    return dcg_td_loss(q_taken, target, step_mask, loss_function)
+
+
+class DCGLoss(LossModule):
+    """The Deep Coordination Graph TD loss (eq. 3) as a TorchRL ``LossModule``.
+
+    Expects sequences ``[B, T]`` (time last; e.g. whole episodes, padded, with a
+    ``("collector", "mask")``), as the recurrent encoder runs in sequence mode inside the loss:
+
+    1. the online network unrolls over the sequence and gives ``Q(tau_t, a_t)`` (eq. 2, plus V(s)
+       for DCG-S);
+    2. one more GRU step on ``("next", observation)`` from the fresh ``h_t`` gives the next step's
+       utilities and payoffs, online (choose ``a*`` by max-plus) and target (evaluate it) --
+       :func:`dcg_bootstrap_value`;
+    3. the value estimator (TD(0) by default) turns ``("next", "reward")``, ``("next", "terminated")``
+       and the bootstrap value into the target; truncated steps bootstrap;
+    4. :func:`dcg_td_loss` averages the squared TD error over valid steps.
+
+    Args:
+        value_network: the :class:`~c3f.modules.DCGValueNetwork` (its graph is the loss's).
+
+    Keyword Args:
+        delay_value: keep target parameters (update them with ``SoftUpdate``/``HardUpdate``).
+        loss_function: ``"l2"``, ``"smooth_l1"`` or ``"l1"``.
+        use_edge_mask: read the per-step adjacency (``tensor_keys.adjacency``) for a dynamic graph.
+        iterations, anytime: max-plus settings for the bootstrap action.
+
+    Returns (forward):
+        ``TensorDict(loss, td_error_abs, q_value, target_value)`` with batch size ``[]``.
+
+    Examples:
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from c3f.modules import CoordinationGraph, DCGValueNetwork
+        >>> from tensordict import TensorDict
+        >>> net = DCGValueNetwork(3, 4, CoordinationGraph.full(2), hidden_size=8)
+        >>> loss = DCGLoss(net)
+        >>> updater = SoftUpdate(loss, tau=0.01)
+        >>> B, T = 5, 7
+        >>> agents = lambda: TensorDict({"observation": torch.randn(B, T, 2, 3),
+        ...                              "action_mask": torch.ones(B, T, 2, 4, dtype=torch.bool)}, [B, T, 2])
+        >>> td = TensorDict({"agents": agents(), "is_init": torch.zeros(B, T, 1, dtype=torch.bool),
+        ...                  "next": TensorDict({"agents": agents(), "reward": torch.randn(B, T, 1),
+        ...                                      "done": torch.zeros(B, T, 1, dtype=torch.bool),
+        ...                                      "terminated": torch.zeros(B, T, 1, dtype=torch.bool)}, [B, T])},
+        ...                 [B, T])
+        >>> td["agents", "action"] = torch.randint(4, (B, T, 2))
+        >>> out = loss(td)
+        >>> out["loss"].backward()
+        >>> sorted(out.keys())
+        ['loss', 'q_value', 'target_value', 'td_error_abs']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys the loss reads; change them with :meth:`set_keys`.
+
+        Attributes:
+            utilities: per-agent utilities written by the value network.
+            payoffs: pairwise payoffs written by the value network.
+            state_value: DCG-S bias written by the value network (if it has a state value head).
+            action: the taken joint action.
+            action_mask: available actions (at the next step, for max-plus).
+            adjacency: per-step adjacency, read only with ``use_edge_mask=True``.
+            reward, done, terminated: under ``"next"``, as TorchRL envs write them.
+            value: where the joint value of the taken action is written for the estimator.
+            value_target: where the estimator writes the TD target.
+            mask: valid steps of padded sequences (absent: all steps count).
+        """
+
+        utilities: NestedKey = ("agents", "utilities")
+        payoffs: NestedKey = "payoffs"
+        state_value: NestedKey = "state_value"
+        action: NestedKey = ("agents", "action")
+        action_mask: NestedKey = ("agents", "action_mask")
+        adjacency: NestedKey = ("agents", "adjacency")
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        value: NestedKey = "chosen_action_value"
+        value_target: NestedKey = "value_target"
+        advantage: NestedKey = "advantage"
+        mask: NestedKey = ("collector", "mask")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0, ValueEstimators.TD1, ValueEstimators.TDLambda)
+    out_keys = ["loss", "td_error_abs", "q_value", "target_value"]
+
+    value_network: DCGValueNetwork
+    value_network_params: TensorDict
+    target_value_network_params: TensorDict
+
+    def __init__(
+        self,
+        value_network: DCGValueNetwork,
+        *,
+        delay_value: bool = True,
+        loss_function: str = "l2",
+        use_edge_mask: bool = False,
+        iterations: int = 8,
+        anytime: bool = True,
+    ) -> None:
+        if not isinstance(value_network, DCGValueNetwork):
+            raise ValueError(f"value_network is a {type(value_network).__name__}; expected a DCGValueNetwork")
+        if loss_function not in _LOSS_FUNCTIONS:
+            raise ValueError(f"loss_function={loss_function!r}; expected one of {_LOSS_FUNCTIONS}")
+        super().__init__()
+        self.delay_value, self.loss_function, self.use_edge_mask = delay_value, loss_function, use_edge_mask
+        self.graph = value_network.graph
+        self.max_plus_kwargs = {"iterations": iterations, "anytime": anytime}
+        self.convert_to_functional(value_network, "value_network", create_target_params=delay_value)
+        self._state_value = value_network.state_value_head is not None
+        self._network_in_keys = list(value_network.in_keys)
+        self.set_keys(
+            utilities=value_network.utilities_key,
+            payoffs=value_network.payoffs_key,
+            state_value=value_network.state_value_key,
+            action=(value_network.group, "action"),
+            action_mask=(value_network.group, "action_mask"),
+            adjacency=(value_network.group, "adjacency"),
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.value,
+                value_target=self.tensor_keys.value_target,
+                advantage=self.tensor_keys.advantage,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._set_in_keys()
+
+    def _set_in_keys(self) -> None:
+        keys = {*self._network_in_keys, self.tensor_keys.action, self.tensor_keys.action_mask}
+        keys |= {("next", *_tuple(k)) for k in self._network_in_keys if _tuple(k) != ("is_init",)}
+        keys |= {("next", *_tuple(k)) for k in (self.tensor_keys.reward, self.tensor_keys.done)}
+        keys |= {
+            ("next", *_tuple(self.tensor_keys.terminated)),
+            ("next", *_tuple(self.tensor_keys.action_mask)),
+        }
+        if self.use_edge_mask:
+            keys |= {self.tensor_keys.adjacency, ("next", *_tuple(self.tensor_keys.adjacency))}
+        self._in_keys = sorted(keys, key=str)
+
+    @property
+    def in_keys(self):
+        if getattr(self, "_in_keys", None) is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
+        """Sets the value estimator: TD(0) (default), TD(1) or TD(lambda); e.g. ``gamma=0.99``."""
+        if value_type is None:
+            value_type = self.default_value_estimator
+        classes = {
+            ValueEstimators.TD0: TD0Estimator,
+            ValueEstimators.TD1: TD1Estimator,
+            ValueEstimators.TDLambda: TDLambdaEstimator,
+        }
+        if value_type not in classes:
+            raise ValueError(f"value_type={value_type!r}; expected one of {list(classes)}")
+        self.value_type = value_type
+        hp = {**default_value_kwargs(value_type), **hyperparams}
+        # The bootstrap value comes from max-plus (passed as next_value), not from a value network.
+        self._value_estimator = classes[value_type](**hp, value_network=None)
+        self._forward_value_estimator_keys()
+
+    def _edge_mask(self, td: TensorDictBase) -> torch.Tensor | None:
+        return (
+            edge_mask_from_adjacency(td.get(self.tensor_keys.adjacency), self.graph)
+            if self.use_edge_mask
+            else None
+        )
+
+    def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """Runs the network with ``params`` over the sequence and one step further on ``"next"``."""
+        network_input = td.select(*self._network_in_keys, strict=False)
+        network_input.set("next", td.get("next").select(*self._network_in_keys, strict=False))
+        with params.to_module(self.value_network):
+            current = self.value_network(network_input)
+            # ("next", hidden) now holds the fresh h_t; the next observation continues from it.
+            nxt = current.get("next").exclude("is_init")
+            with set_recurrent_mode(False):
+                nxt = self.value_network(nxt)
+        return current, nxt
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        if tensordict.batch_dims < 2:
+            raise ValueError(
+                f"the input has batch size {tuple(tensordict.batch_size)}; expected sequences [B, T] "
+                "(time last), e.g. whole episodes from a replay buffer"
+            )
+        keys = self.tensor_keys
+        mask = tensordict.get(keys.mask, None)
+        current, _ = self._values(tensordict, self.value_network_params)
+        q_taken = joint_q(
+            current.get(keys.utilities),
+            current.get(keys.payoffs),
+            self.graph,
+            tensordict.get(keys.action),
+            self._edge_mask(tensordict),
+        )
+        if self._state_value:
+            q_taken = q_taken + current.get(keys.state_value).squeeze(-1)
+
+        with torch.no_grad():
+            _, online_next = self._values(tensordict, self.value_network_params.data)
+            # `.data` is a plain TensorDict: `to_module` on the TensorDictParams itself would turn the
+            # target buffers into Parameters.
+            target = self.target_value_network_params if self.delay_value else self.value_network_params
+            _, target_next = self._values(tensordict, target.data)
+            next_td = tensordict.get("next")
+            next_value = dcg_bootstrap_value(
+                online_next.get(keys.utilities),
+                online_next.get(keys.payoffs),
+                target_next.get(keys.utilities),
+                target_next.get(keys.payoffs),
+                self.graph,
+                _unmask_padding(next_td.get(keys.action_mask, None), mask),
+                self._edge_mask(next_td),
+                target_next.get(keys.state_value) if self._state_value else None,
+                **self.max_plus_kwargs,
+            )
+            estimator_input = tensordict.select(
+                *[("next", *_tuple(k)) for k in (keys.reward, keys.done, keys.terminated)]
+            )
+            estimator_input.set(keys.value, q_taken.detach().unsqueeze(-1))
+            target = self.value_estimator.value_estimate(estimator_input, next_value=next_value.unsqueeze(-1))
+            target = target.squeeze(-1)
+
+        loss = dcg_td_loss(q_taken, target, mask, self.loss_function)
+        with torch.no_grad():
+            valid = torch.ones_like(q_taken, dtype=torch.bool) if mask is None else mask
+            td_error = (q_taken - target).abs()[valid]
+            q_valid = q_taken[valid]
+        return TensorDict(
+            loss=loss,
+            td_error_abs=td_error.mean(),
+            q_value=q_valid.mean(),
+            target_value=target[valid].mean(),
+        )
+
+
+def _tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
