@@ -199,7 +199,10 @@ def test_soft_update_moves_target_parameters_towards_the_online_ones():
     updater.step()
     online = loss.value_network_params.data
     for (_, new), (_, old), (_, src) in zip(
-        loss.target_value_network_params.items(True, True), before.items(True, True), online.items(True, True)
+        loss.target_value_network_params.items(True, True),
+        before.items(True, True),
+        online.items(True, True),
+        strict=True,
     ):
         torch.testing.assert_close(new, 0.5 * old + 0.5 * src)
     assert any(_changed(loss.target_value_network_params, before))
@@ -217,7 +220,9 @@ def test_hard_update_copies_the_online_parameters_every_interval():
         assert not any(_changed(loss.target_value_network_params, before))
     updater.step()
     online = loss.value_network_params.data
-    for (_, new), (_, src) in zip(loss.target_value_network_params.items(True, True), online.items(True, True)):
+    for (_, new), (_, src) in zip(
+        loss.target_value_network_params.items(True, True), online.items(True, True), strict=True
+    ):
         assert torch.equal(new, src)
     assert any(_changed(loss.target_value_network_params, before))
 
@@ -254,7 +259,9 @@ def _learn_climbing_game(graph, steps=150):
     """DCG on the climbing game from uniformly random joint actions; returns the greedy joint action."""
     env = MatrixGameEnv(CLIMBING_PAYOFF, batch_size=[900])
     data = env.rollout(1, break_when_any_done=False)  # [900, 1]: one-step episodes
-    data["agents", "action"] = torch.cartesian_prod(torch.arange(3), torch.arange(3)).repeat(100, 1).unsqueeze(1)
+    data["agents", "action"] = (
+        torch.cartesian_prod(torch.arange(3), torch.arange(3)).repeat(100, 1).unsqueeze(1)
+    )
     data["next", "reward"] = env.payoff[data["agents", "action"][..., 0], data["agents", "action"][..., 1]]
     data["next", "reward"] = data["next", "reward"].unsqueeze(-1)
     net = DCGValueNetwork(1, 3, graph, hidden_size=16)
