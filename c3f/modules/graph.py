@@ -173,7 +173,10 @@ def edge_mask_from_positions(
     dist = (positions[..., ef, :] - positions[..., et, :]).norm(dim=-1)
     mask = dist <= radius
     if alive is not None:
-        if alive.shape != positions.shape[:-1]:
-            raise ValueError(f"alive has shape {tuple(alive.shape)}; expected {tuple(positions.shape[:-1])}")
+        if alive.dtype != torch.bool or alive.shape != positions.shape[:-1]:
+            raise ValueError(
+                f"alive has shape {tuple(alive.shape)} and dtype {alive.dtype}; "
+                f"expected a bool tensor of shape {tuple(positions.shape[:-1])}"
+            )
         mask = mask & alive[..., ef] & alive[..., et]
     return mask

@@ -380,15 +380,16 @@ class DCGLoss(LossModule):
         )
 
     def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        """Runs the network with ``params`` over the sequence and one step further on ``"next"``."""
+        """Runs the network with ``params`` over the sequence, then (without gradient) one GRU step
+        further on ``"next"``: the values at ``t`` and at ``t + 1``."""
         network_input = td.select(*self._network_in_keys, strict=False)
         network_input.set("next", td.get("next").select(*self._network_in_keys, strict=False))
         with params.to_module(self.value_network):
             current = self.value_network(network_input)
-            # ("next", hidden) now holds the fresh h_t; the next observation continues from it.
-            nxt = current.get("next").exclude("is_init")
-            with set_recurrent_mode(False):
-                nxt = self.value_network(nxt)
+            # ("next", hidden) now holds the fresh h_t, from which the next observation continues
+            # (also across an episode end inside the sequence: h_t is the finished episode's).
+            with torch.no_grad(), set_recurrent_mode(False):
+                nxt = self.value_network(current.get("next").exclude("is_init"))
         return current, nxt
 
     @dispatch
@@ -400,7 +401,7 @@ class DCGLoss(LossModule):
             )
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
-        current, _ = self._values(tensordict, self.value_network_params)
+        current, online_next = self._values(tensordict, self.value_network_params)
         q_taken = joint_q(
             current.get(keys.utilities),
             current.get(keys.payoffs),
@@ -412,11 +413,11 @@ class DCGLoss(LossModule):
             q_taken = q_taken + current.get(keys.state_value).squeeze(-1)
 
         with torch.no_grad():
-            _, online_next = self._values(tensordict, self.value_network_params.data)
-            # `.data` is a plain TensorDict: `to_module` on the TensorDictParams itself would turn the
-            # target buffers into Parameters.
-            target = self.target_value_network_params if self.delay_value else self.value_network_params
-            _, target_next = self._values(tensordict, target.data)
+            target_next = online_next
+            if self.delay_value:
+                # `.data` is a plain TensorDict: `to_module` on the TensorDictParams itself would
+                # turn the target buffers into Parameters.
+                _, target_next = self._values(tensordict, self.target_value_network_params.data)
             next_td = tensordict.get("next")
             next_value = dcg_bootstrap_value(
                 online_next.get(keys.utilities),
