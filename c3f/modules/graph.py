@@ -169,6 +169,8 @@ def edge_mask_from_positions(
         raise ValueError(f"positions has shape {tuple(positions.shape)}; expected [*B, {n}, D]")
     if not radius > 0:
         raise ValueError(f"radius={radius!r}; expected a positive distance")
+    if not positions.is_floating_point():  # integer grid positions
+        positions = positions.float()
     ef, et = graph.edges_from.to(positions.device), graph.edges_to.to(positions.device)
     dist = (positions[..., ef, :] - positions[..., et, :]).norm(dim=-1)
     mask = dist <= radius

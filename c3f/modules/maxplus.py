@@ -201,6 +201,7 @@ def _pass_messages(
             else:
                 new = new - (new * norm_weights).sum(-1, keepdim=True)
         if active is not None:
+            # Inactive edges carry no message, so beliefs equal those of the smaller graph exactly.
             new = new * active
         messages = new
         belief = prior.index_add(1, receivers, messages)
