@@ -394,6 +394,24 @@ class DCGLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        # `.data` is a plain TensorDict: `to_module` on the TensorDictParams itself would turn the
+        # target buffers into Parameters.
+        target = self.target_value_network_params.data if self.delay_value else None
+        return self.functional_loss(tensordict, self.value_network_params, target)
+
+    def functional_loss(
+        self,
+        tensordict: TensorDictBase,
+        params: TensorDictBase,
+        target_params: TensorDictBase | None = None,
+    ) -> TensorDict:
+        """The loss with explicit network parameters, differentiable with respect to ``params``.
+
+        ``params`` (and ``target_params``) are TensorDicts shaped like ``value_network_params``, e.g.
+        MAML's adapted parameters ``theta' = theta - alpha * grad``, whose graph back to ``theta``
+        the loss keeps. With ``target_params=None`` the bootstrap uses ``params`` (without gradient).
+        :meth:`forward` is ``functional_loss(td, value_network_params, target_value_network_params)``.
+        """
         if tensordict.batch_dims < 2:
             raise ValueError(
                 f"the input has batch size {tuple(tensordict.batch_size)}; expected sequences [B, T] "
@@ -401,7 +419,7 @@ class DCGLoss(LossModule):
             )
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
-        current, online_next = self._values(tensordict, self.value_network_params)
+        current, online_next = self._values(tensordict, params)
         q_taken = joint_q(
             current.get(keys.utilities),
             current.get(keys.payoffs),
@@ -414,10 +432,8 @@ class DCGLoss(LossModule):
 
         with torch.no_grad():
             target_next = online_next
-            if self.delay_value:
-                # `.data` is a plain TensorDict: `to_module` on the TensorDictParams itself would
-                # turn the target buffers into Parameters.
-                _, target_next = self._values(tensordict, self.target_value_network_params.data)
+            if target_params is not None:
+                _, target_next = self._values(tensordict, target_params)
             next_td = tensordict.get("next")
             next_value = dcg_bootstrap_value(
                 online_next.get(keys.utilities),
