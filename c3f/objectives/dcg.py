@@ -419,7 +419,10 @@ class DCGLoss(LossModule):
             )
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
-        current, online_next = self._values(tensordict, params)
+        # Sequence mode for the encoder. (LossModule's metaclass also sets it for methods named
+        # "*loss", but the loss must not depend on a method's name.)
+        with set_recurrent_mode(True):
+            current, online_next = self._values(tensordict, params)
         q_taken = joint_q(
             current.get(keys.utilities),
             current.get(keys.payoffs),
@@ -433,7 +436,8 @@ class DCGLoss(LossModule):
         with torch.no_grad():
             target_next = online_next
             if target_params is not None:
-                _, target_next = self._values(tensordict, target_params)
+                with set_recurrent_mode(True):
+                    _, target_next = self._values(tensordict, target_params)
             next_td = tensordict.get("next")
             next_value = dcg_bootstrap_value(
                 online_next.get(keys.utilities),

@@ -1,0 +1,496 @@
+"""The C3F meta-update (paper Section III-C, eqs. 4-5) on TensorDict parameters.
+
+Pure functions over parameters shaped like :attr:`DCGLoss.value_network_params
+<c3f.objectives.DCGLoss>`; no env, collector or optimizer. The orchestration (meta-training runs,
+replay buffers, checkpoints) decides which batches and parameters to pass and when to commit the
+returned parameters, e.g. with ``loss.value_network_params.data.update_(new_params)``.
+
+* :func:`maml_meta_gradient`: eq. (4) ``theta'_i = theta_m - alpha * grad L_support_i(theta_m)`` and
+  the gradient of eq. (5)'s outer loss ``sum_i L_query_i(theta'_i)``, second order (through the inner
+  step) or first order.
+* :func:`meta_update`: eq. (5)'s step with one rate per module, ``theta_m <- theta_m - beta_g * g``
+  (``beta_u`` for the utility module, ``beta_p`` for the payoff module, see :class:`MetaRates`).
+* :func:`reptile_update`: ``theta_m <- theta_m + beta_g * mean_i(theta_i - theta_m)`` per module.
+* :class:`MetaMode` and :func:`meta_step`: ``"maml"``, ``"fomaml"``, ``"reptile"``, ``"multitask"``.
+* :func:`parameter_group_map`: the module group of each parameter, from
+  :meth:`DCGValueNetwork.parameter_groups <c3f.modules.DCGValueNetwork.parameter_groups>`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from enum import Enum
+from typing import ClassVar, NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from c3f.modules.network import DCGValueNetwork
+from c3f.objectives.dcg import DCGLoss
+
+__all__ = [
+    "GROUPS",
+    "MetaMode",
+    "MetaRates",
+    "MetaTask",
+    "maml_meta_gradient",
+    "meta_step",
+    "meta_update",
+    "parameter_group_map",
+    "reptile_update",
+]
+
+#: The module groups of :meth:`DCGValueNetwork.parameter_groups`, each with its own outer rate.
+GROUPS = ("encoder", "utility", "payoff", "state_value")
+
+ParamKey = tuple[str, ...]
+
+
+def _check_rate(name: str, value: object) -> float:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, numbers.Real)
+        or not math.isfinite(value)
+        or value < 0
+    ):
+        raise ValueError(f"{name}={value!r}; expected a finite rate >= 0")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class MetaRates:
+    """The step sizes of eqs. (4)-(5): ``alpha`` inside each task, one ``beta`` per module outside.
+
+    The paper gives the utility module ``beta_u`` and the payoff module ``beta_p``, "a little
+    smaller than" ``beta_u`` for stability: payoff gradients of sub-tasks of one task sequence point
+    the same way (the collective knowledge), so their sum in eq. (5) is larger than the utilities',
+    whose task-specific directions partly cancel. The paper gives no values; the default
+    ``beta_payoff`` is ``PAYOFF_RATIO * beta_utility`` with ``PAYOFF_RATIO = 0.8``.
+
+    The paper names only the utility and payoff modules. The shared GRU history encoder gets
+    ``beta_utility`` by default: it turns each robot's own observations into that robot's history
+    ``h_t^i``, i.e. it is part of the per-robot (individual-level) pipeline that ends in the
+    utilities -- in the DCG reference code it is the per-agent RNN whose output the utility head
+    reads -- and its gradients vary with the robot types of a sub-task like the utility head's.
+    The DCG-S state value head ``V(s)`` also defaults to ``beta_utility`` (it is a per-task bias,
+    not pairwise collective knowledge).
+
+    For :func:`reptile_update` the betas are interpolation factors (1 = jump to the tasks' mean);
+    for :func:`meta_update` they are gradient step sizes. ``alpha`` is used only by MAML.
+
+    Defaults are resolved at construction (``beta_payoff=None`` becomes ``0.8 * beta_utility``),
+    so :func:`dataclasses.replace` copies resolved values: pass ``beta_payoff`` again if
+    ``beta_utility`` changes.
+
+    Args:
+        alpha: inner (per-task) step size of eq. (4).
+        beta_utility: ``beta_u``, the outer rate of the utility head.
+        beta_payoff: ``beta_p``, the outer rate of the payoff head (default ``0.8 * beta_utility``).
+        beta_encoder: outer rate of the shared GRU encoder (default ``beta_utility``).
+        beta_state_value: outer rate of the DCG-S state value head (default ``beta_utility``).
+
+    Raises:
+        ValueError: a rate is negative, not finite or not a real number (the message names it).
+
+    Examples:
+        >>> rates = MetaRates(alpha=0.1, beta_utility=0.01)
+        >>> rates.beta_payoff, rates.beta_encoder, rates.for_group("payoff")
+        (0.008, 0.01, 0.008)
+        >>> MetaRates(alpha=0.1, beta_utility=-1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: MetaRates.beta_utility=-1.0; expected a finite rate >= 0
+    """
+
+    PAYOFF_RATIO: ClassVar[float] = 0.8
+
+    alpha: float
+    beta_utility: float
+    beta_payoff: float | None = None
+    beta_encoder: float | None = None
+    beta_state_value: float | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is not None:
+                object.__setattr__(self, f.name, _check_rate(f"MetaRates.{f.name}", value))
+        # Checked above, so the derived defaults are finite and >= 0 too.
+        derived = {
+            "beta_payoff": self.PAYOFF_RATIO * self.beta_utility,
+            "beta_encoder": self.beta_utility,
+            "beta_state_value": self.beta_utility,
+        }
+        for name, value in derived.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+
+    def for_group(self, group: str) -> float:
+        """The outer rate of a module group (one of :data:`GROUPS`)."""
+        if group not in GROUPS:
+            raise ValueError(f"group={group!r}; expected one of {GROUPS}")
+        return getattr(self, f"beta_{group}")
+
+
+class MetaMode(str, Enum):
+    """How the sub-task policies are integrated into the meta policy.
+
+    * ``"maml"``: second-order MAML, eq. (5) with the gradient through the inner step (4).
+    * ``"fomaml"``: first-order MAML, the query gradient at ``theta'_i`` applied to ``theta_m``.
+    * ``"reptile"``: ``theta_m + beta * mean_i(theta_i - theta_m)`` from the sub-tasks' trained
+      parameters.
+    * ``"multitask"``: the ablation without a meta-update. Its training -- one network trained on
+      all sub-tasks' data -- happens in the orchestration; here it only means that the meta
+      parameters are left as they are.
+
+    Examples:
+        >>> MetaMode("fomaml").first_order, MetaMode("maml").first_order
+        (True, False)
+        >>> MetaMode("sgd")
+        Traceback (most recent call last):
+        ...
+        ValueError: mode='sgd'; expected one of ('maml', 'fomaml', 'reptile', 'multitask')
+    """
+
+    MAML = "maml"
+    FOMAML = "fomaml"
+    REPTILE = "reptile"
+    MULTITASK = "multitask"
+
+    @classmethod
+    def _missing_(cls, value: object) -> MetaMode:
+        if isinstance(value, str) and value.lower() in cls._value2member_map_:
+            return cls(value.lower())
+        raise ValueError(f"mode={value!r}; expected one of {tuple(m.value for m in cls)}")
+
+    @property
+    def uses_meta_gradient(self) -> bool:
+        """Whether the mode needs :func:`maml_meta_gradient` (support and query batches)."""
+        return self in (MetaMode.MAML, MetaMode.FOMAML)
+
+    @property
+    def first_order(self) -> bool:
+        """The ``first_order`` flag of :func:`maml_meta_gradient` for this mode."""
+        return self is MetaMode.FOMAML
+
+    @property
+    def updates_meta_params(self) -> bool:
+        """False for the ``multitask`` ablation, which has no meta-update."""
+        return self is not MetaMode.MULTITASK
+
+
+class MetaTask(NamedTuple):
+    """One sub-task's data for MAML: a support batch for eq. (4), a query batch for eq. (5).
+
+    Both are ``[B, T]`` sequences as :class:`~c3f.objectives.DCGLoss` takes them (e.g. disjoint
+    samples of the sub-task's replay buffer). ``target_params`` (shaped like the meta parameters,
+    e.g. the sub-task's target network) is the bootstrap network of both losses; ``None``
+    bootstraps each loss from the parameters it is evaluated at, without gradient, as
+    ``DCGLoss.functional_loss`` does. A plain ``(support, query)`` tuple is accepted too.
+    """
+
+    support: TensorDictBase
+    query: TensorDictBase
+    target_params: TensorDictBase | None = None
+
+
+def _keys(params: TensorDictBase) -> list[ParamKey]:
+    return [(k,) if isinstance(k, str) else tuple(k) for k in params.keys(True, True)]
+
+
+def _from_leaves(keys: Sequence[ParamKey], tensors: Sequence[torch.Tensor]) -> TensorDict:
+    # A plain TensorDict with the nesting of the keys: `to_module` maps it onto the network.
+    return TensorDict(dict(zip(keys, tensors, strict=True)), batch_size=[])
+
+
+def parameter_group_map(
+    source: DCGLoss | DCGValueNetwork, params: TensorDictBase | None = None
+) -> dict[ParamKey, str]:
+    """The module group (``"encoder"``, ``"utility"``, ``"payoff"``, ``"state_value"``) of every parameter.
+
+    :meth:`DCGValueNetwork.parameter_groups` names parameters as ``named_parameters()`` does
+    (``"module.1.module.net.0.weight"``); TensorDict parameters are keyed by tuples
+    (``("module", "1", "module", "net", "0", "weight")``). This maps the latter to the groups.
+
+    Args:
+        source: a :class:`~c3f.objectives.DCGLoss` (its ``value_network``) or the network itself.
+        params: the parameters to map; default the loss's ``value_network_params`` or, for a
+            network, its ``named_parameters()``.
+
+    Returns:
+        ``{key: group}`` with one entry per leaf of ``params``.
+
+    Raises:
+        ValueError: a leaf of ``params`` is in no group, or a grouped parameter is missing.
+
+    Examples:
+        >>> from c3f.modules import CoordinationGraph
+        >>> loss = DCGLoss(DCGValueNetwork(2, 3, CoordinationGraph.full(2), hidden_size=4), delay_value=False)
+        >>> groups = parameter_group_map(loss)
+        >>> groups["module", "2", "module", "net", "0", "weight"], sorted(set(groups.values()))
+        ('payoff', ['encoder', 'payoff', 'utility'])
+    """
+    if isinstance(source, DCGLoss):
+        network = source.value_network
+        keys = _keys(source.value_network_params if params is None else params)
+    elif isinstance(source, DCGValueNetwork):
+        network = source
+        keys = (
+            [tuple(n.split(".")) for n, _ in network.named_parameters()] if params is None else _keys(params)
+        )
+    else:
+        raise ValueError(f"source is a {type(source).__name__}; expected a DCGLoss or a DCGValueNetwork")
+    by_name = {
+        tuple(name.split(".")): group for group, names in network.parameter_groups().items() for name in names
+    }
+    unknown = [g for g in set(by_name.values()) if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"parameter_groups() has groups {sorted(unknown)}; expected some of {GROUPS}")
+    unmapped = [".".join(k) for k in keys if k not in by_name]
+    missing = sorted(".".join(k) for k in set(by_name) - set(keys))
+    if unmapped or missing:
+        raise ValueError(
+            f"params do not match the network's parameter groups: in no group {unmapped}, missing {missing}"
+        )
+    return {k: by_name[k] for k in keys}
+
+
+def _check_groups(params: TensorDictBase, groups: Mapping[ParamKey, str], what: str) -> list[ParamKey]:
+    keys = _keys(params)
+    if set(keys) != set(groups):
+        raise ValueError(
+            f"{what} and groups have different keys: only in {what} "
+            f"{sorted('.'.join(k) for k in set(keys) - set(groups))}, only in groups "
+            f"{sorted('.'.join(k) for k in set(groups) - set(keys))}"
+        )
+    return keys
+
+
+def _as_task(task: MetaTask | tuple) -> MetaTask:
+    if isinstance(task, MetaTask):
+        return task
+    if isinstance(task, tuple) and len(task) in (2, 3):
+        return MetaTask(*task)
+    raise ValueError(f"a task is a {type(task).__name__}; expected a MetaTask or a (support, query) tuple")
+
+
+def maml_meta_gradient(
+    loss: DCGLoss,
+    meta_params: TensorDictBase,
+    tasks: Sequence[MetaTask | tuple[TensorDictBase, TensorDictBase]],
+    alpha: float,
+    first_order: bool = False,
+    *,
+    inner_steps: int = 1,
+) -> TensorDict:
+    """The MAML meta-gradient of eqs. (4)-(5): ``sum_i grad_{theta_m} L_query_i(theta'_i)``.
+
+    For each task, ``inner_steps`` gradient steps on its support batch from ``theta_m``
+    (eq. 4: ``theta' = theta - alpha * grad L_support(theta)``), then the gradient of its query loss
+    at the adapted ``theta'_i``:
+
+    * second order (``first_order=False``): differentiated through the inner steps (the inner
+      gradients are built with ``create_graph=True``), the exact gradient of
+      ``sum_i L_query_i(theta'_i(theta_m))``;
+    * first order: the inner gradients are constants, so the result is ``sum_i`` of the query
+      gradient at ``theta'_i``.
+
+    The losses are ``loss.functional_loss(batch, params, task.target_params)["loss"]``; the TD
+    target is a constant in both (semi-gradient TD, as in DCG training). ``meta_params`` is not
+    modified and needs no ``requires_grad``; the gradient is taken on detached copies.
+
+    Args:
+        loss: the DCG loss whose ``value_network`` the parameters belong to.
+        meta_params: ``theta_m``, shaped like ``loss.value_network_params``.
+        tasks: one :class:`MetaTask` (or ``(support, query)`` tuple) per sub-task ``T_i``.
+        alpha: the inner step size of eq. (4).
+        first_order: first-order MAML instead of second order.
+
+    Keyword Args:
+        inner_steps: gradient steps of eq. (4) on the support batch (default 1).
+
+    Returns:
+        A TensorDict of gradients shaped like ``meta_params``, without graph.
+
+    Raises:
+        ValueError: no task, a negative or non-finite ``alpha``, or ``inner_steps < 1``.
+
+    Examples:
+        >>> from c3f.modules import CoordinationGraph
+        >>> loss = DCGLoss(DCGValueNetwork(3, 2, CoordinationGraph.full(2), hidden_size=4), delay_value=False)
+        >>> def batch(b=2, t=3):
+        ...     agents = lambda: TensorDict({"observation": torch.randn(b, t, 2, 3)}, [b, t, 2])
+        ...     done = torch.zeros(b, t, 1, dtype=torch.bool)
+        ...     td = TensorDict({"agents": agents(), "is_init": done.clone(),
+        ...                      "next": TensorDict({"agents": agents(), "reward": torch.randn(b, t, 1),
+        ...                                          "done": done, "terminated": done}, [b, t])}, [b, t])
+        ...     td["agents", "action"] = torch.randint(2, (b, t, 2))
+        ...     return td
+        >>> tasks = [MetaTask(batch(), batch()), MetaTask(batch(), batch())]
+        >>> grads = maml_meta_gradient(loss, loss.value_network_params, tasks, alpha=0.1)
+        >>> rates = MetaRates(alpha=0.1, beta_utility=0.01)
+        >>> new = meta_update(loss.value_network_params, grads, rates, parameter_group_map(loss))
+        >>> _ = loss.value_network_params.data.update_(new)  # commit the meta-update
+        >>> key = ("module", "1", "module", "net", "0", "bias")  # a utility-head parameter
+        >>> torch.equal(loss.value_network_params[key].data, new[key])
+        True
+    """
+    tasks = [_as_task(t) for t in tasks]
+    if not tasks:
+        raise ValueError("tasks is empty; expected at least one (support, query) task")
+    alpha = _check_rate("alpha", alpha)
+    if isinstance(inner_steps, bool) or not isinstance(inner_steps, int) or inner_steps < 1:
+        raise ValueError(f"inner_steps={inner_steps!r}; expected an int >= 1")
+    keys = _keys(meta_params)
+    # Fresh leaves: the caller's tensors (maybe nn.Parameters) get no .grad and keep their flags.
+    theta = [meta_params.get(k).detach().requires_grad_(True) for k in keys]
+    total = [torch.zeros_like(p) for p in theta]
+
+    def grad(value: torch.Tensor, wrt: list[torch.Tensor], create_graph: bool) -> list[torch.Tensor]:
+        # A parameter the loss does not reach (e.g. an unused head) has a zero gradient.
+        grads = torch.autograd.grad(value, wrt, create_graph=create_graph, allow_unused=True)
+        return [torch.zeros_like(p) if g is None else g for g, p in zip(grads, wrt, strict=True)]
+
+    with torch.enable_grad():
+        for task in tasks:
+            adapted = theta
+            for _ in range(inner_steps):
+                support = loss.functional_loss(task.support, _from_leaves(keys, adapted), task.target_params)
+                g = grad(support["loss"], adapted, create_graph=not first_order)
+                adapted = [p - alpha * gp for p, gp in zip(adapted, g, strict=True)]
+                if first_order:
+                    # New leaves: the query gradient is taken at theta', not through the step.
+                    adapted = [p.detach().requires_grad_(True) for p in adapted]
+            query = loss.functional_loss(task.query, _from_leaves(keys, adapted), task.target_params)
+            g = grad(query["loss"], adapted if first_order else theta, create_graph=False)
+            total = [acc + gq.detach() for acc, gq in zip(total, g, strict=True)]
+    return _from_leaves(keys, total)
+
+
+def meta_update(
+    meta_params: TensorDictBase,
+    meta_grads: TensorDictBase,
+    rates: MetaRates,
+    groups: Mapping[ParamKey, str],
+) -> TensorDict:
+    """Eq. (5)'s step with one rate per module: ``theta_m - beta_g * g`` for each parameter.
+
+    Not in place: returns new tensors, so the caller decides when to commit them. A group with
+    rate 0 is copied bit for bit.
+
+    Args:
+        meta_params: ``theta_m``.
+        meta_grads: ``g``, e.g. from :func:`maml_meta_gradient`, with the same keys.
+        rates: the outer rates (``rates.for_group``).
+        groups: ``{key: group}`` from :func:`parameter_group_map`.
+
+    Examples:
+        >>> theta = TensorDict({("module", "1", "w"): torch.ones(2), ("module", "2", "w"): torch.ones(2)}, [])
+        >>> groups = {("module", "1", "w"): "utility", ("module", "2", "w"): "payoff"}
+        >>> new = meta_update(theta, theta.clone(), MetaRates(0.1, 0.5, beta_payoff=0.25), groups)
+        >>> new["module", "1", "w"], new["module", "2", "w"]
+        (tensor([0.5000, 0.5000]), tensor([0.7500, 0.7500]))
+    """
+    keys = _check_groups(meta_params, groups, "meta_params")
+    if set(_keys(meta_grads)) != set(keys):
+        raise ValueError("meta_grads and meta_params have different keys")
+    out = []
+    with torch.no_grad():
+        for k in keys:
+            p, beta = meta_params.get(k).detach(), rates.for_group(groups[k])
+            out.append(p.clone() if beta == 0.0 else p - beta * meta_grads.get(k).detach())
+    return _from_leaves(keys, out)
+
+
+def reptile_update(
+    meta_params: TensorDictBase,
+    task_params: Sequence[TensorDictBase],
+    rates: MetaRates,
+    groups: Mapping[ParamKey, str],
+) -> TensorDict:
+    """Reptile: ``theta_m + beta_g * mean_i(theta_i - theta_m)`` per module group.
+
+    Computed as ``lerp(theta_m, mean_i theta_i, beta_g)`` (the same value), so ``beta_g = 1``
+    gives exactly the tasks' mean, and one task's parameters bit for bit. Not in place.
+
+    Args:
+        meta_params: ``theta_m``.
+        task_params: the sub-tasks' parameters ``theta_i`` (e.g. after their DCG training runs).
+        rates: the outer rates, here interpolation factors.
+        groups: ``{key: group}`` from :func:`parameter_group_map`.
+
+    Raises:
+        ValueError: no task parameters, or keys that differ from ``meta_params``.
+
+    Examples:
+        >>> theta = TensorDict({("module", "1", "w"): torch.zeros(2)}, [])
+        >>> tasks = [theta + 1.0, theta + 3.0]
+        >>> new = reptile_update(theta, tasks, MetaRates(0.0, 0.5), {("module", "1", "w"): "utility"})
+        >>> new["module", "1", "w"]
+        tensor([1., 1.])
+    """
+    if len(task_params) == 0:
+        raise ValueError("task_params is empty; expected the parameters of at least one task")
+    keys = _check_groups(meta_params, groups, "meta_params")
+    for i, params in enumerate(task_params):
+        if set(_keys(params)) != set(keys):
+            raise ValueError(f"task_params[{i}] and meta_params have different keys")
+    out = []
+    with torch.no_grad():
+        for k in keys:
+            p, beta = meta_params.get(k).detach(), rates.for_group(groups[k])
+            if beta == 0.0:
+                out.append(p.clone())
+                continue
+            mean = torch.stack([params.get(k).detach() for params in task_params]).mean(0)
+            out.append(torch.lerp(p, mean, beta))
+    return _from_leaves(keys, out)
+
+
+def meta_step(
+    mode: MetaMode | str,
+    meta_params: TensorDictBase,
+    rates: MetaRates,
+    groups: Mapping[ParamKey, str],
+    *,
+    loss: DCGLoss | None = None,
+    tasks: Sequence[MetaTask | tuple[TensorDictBase, TensorDictBase]] | None = None,
+    task_params: Sequence[TensorDictBase] | None = None,
+    inner_steps: int = 1,
+) -> TensorDict:
+    """One meta-update in the given mode; returns the new meta parameters (not in place).
+
+    * ``"maml"`` / ``"fomaml"``: :func:`meta_update` with :func:`maml_meta_gradient` (needs
+      ``loss`` and ``tasks``; ``rates.alpha`` is the inner step).
+    * ``"reptile"``: :func:`reptile_update` (needs ``task_params``).
+    * ``"multitask"``: no meta-update; a copy of ``meta_params``.
+
+    Raises:
+        ValueError: an unknown mode, or the inputs that mode needs are missing or empty.
+
+    Examples:
+        >>> theta = TensorDict({("module", "1", "w"): torch.zeros(2)}, [])
+        >>> groups = {("module", "1", "w"): "utility"}
+        >>> new = meta_step("reptile", theta, MetaRates(0.0, 1.0), groups, task_params=[theta + 2.0])
+        >>> new["module", "1", "w"]
+        tensor([2., 2.])
+        >>> meta_step("multitask", theta, MetaRates(0.0, 1.0), groups)["module", "1", "w"]
+        tensor([0., 0.])
+    """
+    mode = MetaMode(mode)
+    if mode.uses_meta_gradient:
+        if loss is None or tasks is None:
+            raise ValueError(f"mode={mode.value!r} needs loss and tasks (support and query batches)")
+        grads = maml_meta_gradient(
+            loss, meta_params, tasks, rates.alpha, first_order=mode.first_order, inner_steps=inner_steps
+        )
+        return meta_update(meta_params, grads, rates, groups)
+    if mode is MetaMode.REPTILE:
+        if task_params is None:
+            raise ValueError("mode='reptile' needs task_params (the sub-tasks' trained parameters)")
+        return reptile_update(meta_params, task_params, rates, groups)
+    keys = _check_groups(meta_params, groups, "meta_params")
+    return _from_leaves(keys, [meta_params.get(k).detach().clone() for k in keys])
