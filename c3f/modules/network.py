@@ -120,15 +120,11 @@ class DCGValueNetwork(TensorDictSequential):
     def parameter_groups(self) -> dict[str, list[str]]:
         """Parameter names (as in ``named_parameters()``) of each module: ``encoder``, ``utility``,
         ``payoff`` and, for DCG-S, ``state_value``."""
-        prefixes = {
-            "encoder": "module.0.",
-            "utility": "module.1.",
-            "payoff": "module.2.",
-            "state_value": "module.3.",
-        }
-        names = [name for name, _ in self.named_parameters()]
+        heads = {"encoder": self.encoder, "utility": self.module[1], "payoff": self.module[2]}
+        if self.state_value_head is not None:
+            heads["state_value"] = self.module[3]
+        index = {id(module): i for i, module in enumerate(self.module)}
         return {
-            group: [n for n in names if n.startswith(prefix)]
-            for group, prefix in prefixes.items()
-            if any(n.startswith(prefix) for n in names)
+            group: [f"module.{index[id(module)]}.{name}" for name, _ in module.named_parameters()]
+            for group, module in heads.items()
         }
