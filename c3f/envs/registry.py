@@ -32,6 +32,7 @@ __all__ = ["FAMILIES", "Task", "TaskSequence", "families", "make_task", "task_se
 #: family name -> module that defines ``TASKS``, ``SEQUENCES`` and ``make_env``.
 FAMILIES: dict[str, str] = {
     "matrix": "c3f.envs.matrix_games",
+    "skirmish": "c3f.envs.skirmish.tasks",
 }
 
 

@@ -1,0 +1,759 @@
+"""The vectorised battle core of the skirmish env: ``B`` SMAC-like battles as tensors.
+
+Every rule of the game lives here, once; the TorchRL and PettingZoo front-ends only convert.
+
+**Units and slots.** A battle has ``U = N + M`` unit slots: ``N`` allied slots (the agents) then ``M``
+enemy slots. ``N``/``M`` default to the scenario's team sizes; larger ``max_allies``/``max_enemies`` pad
+the teams with *absent* slots (never alive, never observed, never attackable), so that scenarios
+with different team sizes share one observation/state/action layout. All state is batched
+(``pos [B, U, 2]``, ``hp [B, U]``, ...) and every step is a fixed sequence of tensor operations
+over all battles and units (no per-unit Python loop), so the core runs unchanged on CUDA.
+
+**Time.** One step is SMAC's 8 game loops, :data:`~c3f.envs.skirmish.units.STEP_SECONDS` = 0.357 s
+(22.4 loops/s), integrated in ``scenario.substeps`` equal ticks of ``dt`` (default 8: one tick per
+game loop, SC2's own clock). The allies' actions become orders at the start of the step (SMAC's
+units execute them; an attack order ends when its target dies, and the ally then idles until its
+next order: SMAC's allied units are passive). Within a tick, in order:
+
+1. *Attacks.* A unit whose target is within reach (weapon range + both radii, edge to edge)
+   attacks if its weapon gets ready during the tick. Hits are resolved simultaneously and, per
+   target, in attacker order: shields absorb damage first (ignoring armor), the rest minus armor
+   (at least :data:`~c3f.envs.skirmish.units.MIN_HIT_DAMAGE`) hits the hit points. The weapon
+   cooldown carries the sub-tick remainder, so the attack rate is exactly ``1 / cooldown`` at any
+   ``substeps``.
+2. *Shields* regenerate 2/s once a unit has taken no damage for 10 s (exactly, per tick overlap);
+   units with no hit points left die.
+3. *Targets.* An ally's attack order lapses if its target died. An enemy (the built-in AI,
+   smaclite's model of SC2's attack-move) keeps its target while the target is alive and within
+   its leash (``max(attack range, SCAN_RANGE)`` + both radii) or is the ally that last damaged it
+   and is in sight; otherwise it acquires the nearest live ally within ``SCAN_RANGE`` + that ally's
+   radius, or its last attacker if in sight; with no target it walks toward the scenario's attack
+   point (stopping 2 units short, so an idle group gathers around it).
+4. *Movement.* Units out of reach walk toward their target (stopping just inside reach), allies
+   with a move order toward its point (2 units from where they stood), at most ``speed * dt``.
+   Then overlapping live units are pushed apart along the line of centres (Jacobi passes: one per
+   tick at 4 or more ticks per step, else two); a unit attacking in reach holds its ground (as
+   in SC2) and yields only 5% of an overlap to a unit that is not, and everything is clamped to
+   the map. Distances for the next tick's attacks and targets are those before this push.
+
+**Randomness.** The only random quantity is the spawn jitter, drawn at reset from battle ``b``'s
+private ``torch.Generator`` seeded with ``seed + b``: a batch of ``B`` battles seeded with ``s``
+reproduces ``B`` single battles seeded with ``s, s + 1, ...``.
+
+Examples:
+    >>> import torch
+    >>> from c3f.envs.skirmish.core import SkirmishCore
+    >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+    >>> core = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=2, seed=0)
+    >>> core.obs_size, core.state_size, core.n_actions
+    (80, 120, 11)
+    >>> out = core.step(torch.ones(2, 5, dtype=torch.long))  # everybody stops
+    >>> out["reward"].tolist(), out["terminated"].tolist()
+    ([0.0, 0.0], [False, False])
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from c3f.envs.skirmish.scenario import SkirmishScenario
+from c3f.envs.skirmish.units import (
+    GAME_LOOPS_PER_SECOND,
+    MIN_HIT_DAMAGE,
+    MOVE_AMOUNT,
+    SCAN_RANGE,
+    SHIELD_REGEN_DELAY,
+    SHIELD_REGEN_RATE,
+    SHOOT_RANGE,
+    SIGHT_RANGE,
+    STEP_SECONDS,
+    UNIT_TYPES,
+)
+
+__all__ = ["N_ACTIONS_NO_ATTACK", "SkirmishCore", "resolve_attacks"]
+
+#: Actions 0..5: no-op, stop, move north, south, east, west; action 6 + i attacks enemy slot i.
+N_ACTIONS_NO_ATTACK = 6
+#: (dx, dy) of the moves north, south, east, west (actions 2..5).
+_MOVE_DIRS = ((0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0))
+#: Spacing of the units of a spawn formation (a column through the spawn point), map units.
+_FORMATION_SPACING = 1.5
+#: A chasing unit stops this far inside its reach, so float noise cannot leave it just outside.
+_REACH_SLACK = 1e-3
+#: Attack-moving enemies without a target stop this close to the attack point, so that an idle
+#: group gathers around the point instead of piling onto it.
+_ARRIVAL_RADIUS = 2.0
+#: Collision passes (Jacobi) per tick: 1 at 4 or more ticks per step, 2 for coarser ticks, whose
+#: longer moves leave more overlap to resolve.
+_FINE_SUBSTEPS = 4
+#: How readily a unit attacking in reach yields in a collision, relative to 1 for everybody else.
+_HOLD_GIVE = 0.05
+
+
+def resolve_attacks(
+    hp: torch.Tensor,
+    shield: torch.Tensor,
+    armor: torch.Tensor,
+    target: torch.Tensor,
+    hit_damage: torch.Tensor,
+    n_hits: torch.Tensor,
+    earlier: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Resolves one tick's attacks: all at once, but on each target in attacker order, hit by hit.
+
+    Per hit, the shield absorbs damage first (ignoring armor); what gets through, minus the
+    target's armor but at least :data:`~c3f.envs.skirmish.units.MIN_HIT_DAMAGE`, hits the hit points.
+
+    Args:
+        hp: ``[B, U]`` hit points of every unit.
+        shield: ``[B, U]`` shield points.
+        armor: ``[U]`` armor.
+        target: int ``[B, U]``, the unit each attacker hits (ignored where ``hit_damage`` is 0).
+        hit_damage: ``[B, U]`` damage of one hit of each attacker (0: does not attack).
+        n_hits: ``[H, U]`` float, 1 where attacker ``u`` deals hit ``h`` (e.g. two rows for the
+            zealot's double strike).
+        earlier: optional precomputed bool ``[U, U]``, ``earlier[i, k] = k < i``.
+
+    Returns:
+        ``(hp, shield, last_attacker)``: ``hp`` floored at 0; ``last_attacker`` int ``[B, U]`` is the
+        highest-indexed unit that hit each unit, -1 for none.
+
+    Examples:
+        >>> import torch
+        >>> hp, sh, by = resolve_attacks(  # unit 1 (80 hp, 5 shield) takes two 18-damage hits from unit 0
+        ...     torch.tensor([[80.0, 80.0]]), torch.tensor([[80.0, 5.0]]), torch.tensor([1.0, 1.0]),
+        ...     torch.tensor([[1, 0]]), torch.tensor([[18.0, 0.0]]), torch.tensor([[1.0, 1.0], [1.0, 0.0]]))
+        >>> hp.tolist(), sh.tolist(), by.tolist()  # 5 to the shield, 13 - 1, then 18 - 1 to the hit points
+        ([[80.0, 51.0]], [[80.0, 0.0]], [[-1, 0]])
+    """
+    u = hp.shape[-1]
+    if earlier is None:
+        earlier = torch.ones(u, u, dtype=torch.bool, device=hp.device).tril(-1)
+    total = hit_damage * n_hits.sum(0)  # all hits of each attacker
+    # Raw damage of the earlier attackers (lower slots) on the same target this tick.
+    same = (target.unsqueeze(-1) == target.unsqueeze(-2)) & earlier
+    prior = (same * total.unsqueeze(-2)).sum(-1)  # (a multiply: torch.where is slow on big CPU tensors)
+    shield_t, armor_t = shield.gather(-1, target), armor[target]
+    to_shield = torch.zeros_like(hp)
+    to_hp = torch.zeros_like(hp)
+    for hit in n_hits:  # the (at most 2) hits of an attack, in order
+        dmg = hit_damage * hit
+        # While shield is left a hit goes to it in full; the hit that breaks it spills over.
+        absorbed = torch.minimum((shield_t - prior).clamp(min=0.0), dmg)
+        rest = dmg - absorbed
+        # 1e-4, not 0: a float crumb of spill-over must not cost the 0.5 minimum damage.
+        to_hp = to_hp + torch.where(rest > 1e-4, (rest - armor_t).clamp(min=MIN_HIT_DAMAGE), 0.0)
+        to_shield = to_shield + absorbed
+        prior = prior + dmg
+    zeros = torch.zeros_like(hp)
+    hp = (hp - zeros.scatter_add(-1, target, to_hp)).clamp(min=0.0)
+    shield = shield - zeros.scatter_add(-1, target, to_shield)
+    ids = torch.arange(u, device=hp.device).expand_as(target)
+    by = torch.full_like(target, -1).scatter_reduce(
+        -1, target, torch.where(total > 0, ids, -1), reduce="amax", include_self=True
+    )
+    return hp, shield, by
+
+
+def _int_at_least(value, arg: str, minimum: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{arg}={value!r}; expected an int >= {minimum}")
+    return value
+
+
+class SkirmishCore:
+    """``B`` batched skirmish battles of one scenario (see the module docstring for the rules).
+
+    Observation (per ally, SMAC's layout, all zeros for a dead ally; distances over sight range 9):
+    ``[4 move-availability bits] + M x [attackable, dist, dx, dy, hp, shield, type one-hot]
+    + (N - 1) x [visible, dist, dx, dy, hp, shield, type one-hot (, last-action one-hot)]
+    + [own hp, own shield, own type one-hot]``; enemy/ally features are zero unless the unit is
+    alive and strictly within sight. Health and shield are fractions of their maxima; the type
+    one-hot is ``[stalker, zealot]`` for both teams (SMAC's enemy one-hot is swapped, an artefact of
+    SC2's unit ids that is not reproduced).
+
+    State: ``N x [hp, cooldown, x, y, shield, type one-hot]`` (x, y relative to the map centre over the
+    map width/height; cooldown in game loops over SMAC's normaliser 35 / 22), then
+    ``M x [hp, x, y, shield, type one-hot]``, then ``N x`` last-action one-hot; dead units are zeros.
+
+    Action mask: a dead (or absent) ally may only no-op (0); a live ally may stop (1) always, move
+    (2-5) if the point 1 unit ahead is inside the map, and attack enemy ``i`` (6 + i) if it is
+    alive and at most 6 away (centre to centre).
+
+    Args:
+        scenario: the battle setting.
+        batch_size: number of battles ``B``.
+
+    Keyword Args:
+        max_allies: allied slots ``N`` (default: ``scenario.n_allies``); extra slots are absent units.
+        max_enemies: enemy slots ``M`` (default: ``scenario.n_enemies``).
+        device: torch device of all tensors.
+        seed: seed of battle 0's generator (battle ``b`` uses ``seed + b``).
+
+    Examples:
+        >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+        >>> core = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s4z"), batch_size=3, max_allies=6)
+        >>> core.observation.shape, core.state.shape, core.action_mask.shape
+        (torch.Size([3, 6, 96]), torch.Size([3, 150]), torch.Size([3, 6, 12]))
+        >>> core.alive[0].tolist()  # slot 5 is padding: an absent unit
+        [True, True, True, True, True, False]
+    """
+
+    def __init__(
+        self,
+        scenario: SkirmishScenario,
+        batch_size: int = 1,
+        *,
+        max_allies: int | None = None,
+        max_enemies: int | None = None,
+        device: torch.device | str | None = None,
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(scenario, SkirmishScenario):
+            raise ValueError(f"scenario={scenario!r}; expected a SkirmishScenario")
+        self.scenario = scenario
+        self.batch_size = _int_at_least(batch_size, "batch_size", 1)
+        n = scenario.n_allies if max_allies is None else _int_at_least(max_allies, "max_allies", 1)
+        m = scenario.n_enemies if max_enemies is None else _int_at_least(max_enemies, "max_enemies", 1)
+        if n < scenario.n_allies:
+            raise ValueError(
+                f"max_allies={max_allies!r}; expected an int >= the scenario's {scenario.n_allies} allies"
+            )
+        if m < scenario.n_enemies:
+            raise ValueError(
+                f"max_enemies={max_enemies!r}; expected an int >= the scenario's {scenario.n_enemies} enemies"
+            )
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        self.n_allies, self.n_enemies, self.n_units = n, m, n + m
+        self.n_actions = N_ACTIONS_NO_ATTACK + m
+        self.n_types = len(UNIT_TYPES)
+        self.dt = STEP_SECONDS / scenario.substeps
+        self._passes = 1 if scenario.substeps >= _FINE_SUBSTEPS else 2
+        self._skip_idle_ticks = self.device.type == "cpu"
+        type_feats = self.n_types
+        ally_feats = 4 + 2 + type_feats + (self.n_actions if scenario.obs_last_action else 0)
+        #: per-ally observation size F (80 for SMAC's 5 v 5 Protoss)
+        self.obs_size = 4 + m * (4 + 2 + type_feats) + (n - 1) * ally_feats + 2 + type_feats
+        #: state size S (120 for SMAC's 5 v 5 Protoss)
+        self.state_size = (
+            n * (4 + 1 + type_feats)
+            + m * (3 + 1 + type_feats)
+            + (n * self.n_actions if scenario.state_last_action else 0)
+        )
+        self._build_constants()
+        self._allocate()
+        self.seed(seed)
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+    def _build_constants(self) -> None:
+        s, n, u, dev = self.scenario, self.n_allies, self.n_units, self.device
+        names = list(UNIT_TYPES)
+        slots: list[str | None] = [*s.allies, *[None] * (n - s.n_allies), *s.enemies]
+        slots += [None] * (u - len(slots))
+        stats = [UNIT_TYPES[t] if t is not None else UNIT_TYPES[names[0]] for t in slots]
+
+        def const(values, dtype=torch.float32) -> torch.Tensor:
+            return torch.tensor(values, dtype=dtype, device=dev)
+
+        self._present = const([t is not None for t in slots], torch.bool)
+        #: unit type index of every slot, -1 for absent slots
+        self.unit_type = const([names.index(t) if t is not None else -1 for t in slots], torch.long)
+        present = self._present.float()
+        self._hp_max = const([st.hp for st in stats]) * present
+        self._sh_max = const([st.shield for st in stats]) * present
+        self._inv_hp_max = torch.where(self._hp_max > 0, 1.0 / self._hp_max.clamp(min=1e-9), 0.0)
+        self._inv_sh_max = torch.where(self._sh_max > 0, 1.0 / self._sh_max.clamp(min=1e-9), 0.0)
+        self._armor = const([st.armor for st in stats])
+        self._damage = const([st.damage for st in stats])
+        self._bonus = const([st.bonus_vs_armored for st in stats])
+        self._armored = const([float(st.armored) for st in stats])
+        max_hits = max(st.attacks for st in UNIT_TYPES.values())
+        self._hit_slots = const([[float(h < st.attacks) for st in stats] for h in range(max_hits)])  # [H, U]
+        self._cd_max = const([st.cooldown for st in stats])
+        self._radius = const([st.radius for st in stats])
+        self._speed = const([st.speed for st in stats])
+        self._step_len = self._speed * self.dt  # the farthest a unit walks in one tick
+        self._arrival = torch.where(torch.arange(u, device=dev) >= n, _ARRIVAL_RADIUS, 0.0)
+        self._reach = const([st.attack_range + st.radius for st in stats])  # + target radius at use
+        self._leash = const([max(st.attack_range, SCAN_RANGE) + st.radius for st in stats])
+        self._cd_state = const([GAME_LOOPS_PER_SECOND / st.cooldown_norm for st in stats])
+        onehot = torch.zeros(u, self.n_types, device=dev)
+        for i, t in enumerate(slots):
+            if t is not None:
+                onehot[i, names.index(t)] = 1.0
+        self._onehot = onehot
+        self._is_enemy = torch.arange(u, device=dev) >= n
+        self._ally_ids = torch.arange(n, device=dev)
+        self._scan_a = SCAN_RANGE + self._radius[:n]  # acquisition distance of each ally as a target
+        self._rsum = self._radius[:, None] + self._radius[None, :]
+        self._offdiag = ~torch.eye(u, dtype=torch.bool, device=dev)
+        self._earlier = torch.ones(u, u, dtype=torch.bool, device=dev).tril(-1)
+        self._others = torch.tensor(
+            [[j for j in range(n) if j != i] for i in range(n)], dtype=torch.long, device=dev
+        ).reshape(n, n - 1)
+        # A tiny fixed offset between every pair so that two units on the same point still have a
+        # line of centres to be pushed apart along (the lower slot goes west).
+        sign = torch.sign(torch.arange(u, device=dev)[None, :] - torch.arange(u, device=dev)[:, None]).float()
+        self._tie = sign * 1e-5
+        w, h = s.map_size
+        self._size = const([w, h])
+        self._centre = self._size / 2
+        self._lo = self._radius[:, None].expand(u, 2).clone()
+        self._hi = self._size[None, :] - self._radius[:, None]
+        dirs = torch.zeros(self.n_actions, 2, device=dev)
+        dirs[2:6] = const(_MOVE_DIRS)
+        self._action_dirs = dirs * MOVE_AMOUNT
+        self._probe_dirs = const(_MOVE_DIRS) * (MOVE_AMOUNT / 2)  # SMAC probes half the move amount
+        self._attack_point = const(s.attack_point if s.attack_point is not None else s.ally_spawn)
+        self._spawn = self._formation()
+        team_max = self._hp_max + self._sh_max
+        self._ally_total = team_max[:n].sum()
+        self._enemy_total = team_max[n:].sum()
+        # SMAC's max_reward: every enemy killed, all their hit points and shields, and the win bonus.
+        self.max_reward = s.n_enemies * s.reward_death_value + s.reward_win + float(self._enemy_total)
+        self._reward_div = self.max_reward / s.reward_scale_rate if s.reward_scale else 1.0
+
+    def _formation(self) -> torch.Tensor:
+        """Spawn points ``[U, 2]`` before jitter (absent slots sit at the spawn, unused)."""
+        s, n = self.scenario, self.n_allies
+
+        def column(count: int, centre: tuple[float, float]) -> list[tuple[float, float]]:
+            return [(centre[0], centre[1] + (i - (count - 1) / 2) * _FORMATION_SPACING) for i in range(count)]
+
+        allies = list(s.ally_positions) if s.ally_positions is not None else column(s.n_allies, s.ally_spawn)
+        enemies = (
+            list(s.enemy_positions) if s.enemy_positions is not None else column(s.n_enemies, s.enemy_spawn)
+        )
+        allies += [s.ally_spawn] * (n - s.n_allies)
+        enemies += [s.enemy_spawn] * (self.n_enemies - s.n_enemies)
+        return torch.tensor(allies + enemies, dtype=torch.float32, device=self.device)
+
+    def _allocate(self) -> None:
+        b, u, n, dev = self.batch_size, self.n_units, self.n_allies, self.device
+        self.pos = torch.zeros(b, u, 2, device=dev)
+        self.hp = torch.zeros(b, u, device=dev)
+        self.shield = torch.zeros(b, u, device=dev)
+        self.cooldown = torch.zeros(b, u, device=dev)  # seconds until the weapon is ready
+        self.since_damage = torch.zeros(b, u, device=dev)  # seconds since the unit last took damage
+        self.target = torch.full((b, u), -1, dtype=torch.long, device=dev)  # unit slot index, -1 none
+        self.moving = torch.zeros(b, u, dtype=torch.bool, device=dev)  # allies with a move order
+        self.move_goal = torch.zeros(b, u, 2, device=dev)
+        self.last_attacker = torch.full((b, u), -1, dtype=torch.long, device=dev)
+        self.fired_at = torch.full((b, u), -1, dtype=torch.long, device=dev)  # during the last step
+        self.last_action = torch.full((b, n), -1, dtype=torch.long, device=dev)  # -1: none yet
+        self.step_count = torch.zeros(b, dtype=torch.long, device=dev)
+        self.terminated = torch.zeros(b, dtype=torch.bool, device=dev)
+        self.truncated = torch.zeros(b, dtype=torch.bool, device=dev)
+        self.won = torch.zeros(b, dtype=torch.bool, device=dev)
+
+    # ------------------------------------------------------------------ seeding and reset
+    def seed(self, seed: int) -> None:
+        """Seeds battle ``b``'s private generator with ``seed + b``.
+
+        Args:
+            seed: an int; negative seeds and seeds above 2**63 are folded into range.
+
+        Examples:
+            >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+            >>> a, b = (SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=2) for _ in "ab")
+            >>> a.seed(7); a.reset(); b.seed(8); b.reset()
+            >>> torch.equal(a.pos[1], b.pos[0])  # battle 1 of seed 7 is battle 0 of seed 8
+            True
+        """
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise ValueError(f"seed={seed!r}; expected an int")
+        self._generators = []
+        for b in range(self.batch_size):
+            g = torch.Generator(device=self.device)
+            g.manual_seed((seed + b) % (2**63))
+            self._generators.append(g)
+
+    @property
+    def done(self) -> torch.Tensor:
+        """bool ``[B]``: the battle has ended (terminated or truncated) and awaits a reset.
+
+        Examples:
+            >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+            >>> SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z")).done.tolist()
+            [False]
+        """
+        return self.terminated | self.truncated
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Starts new episodes in the battles selected by ``mask`` (bool ``[B]``; default: all).
+
+        Args:
+            mask: which battles to reset.
+
+        Examples:
+            >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+            >>> core = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=2)
+            >>> _ = core.step(torch.ones(2, 5, dtype=torch.long))
+            >>> core.reset(torch.tensor([True, False]))
+            >>> core.step_count.tolist()
+            [0, 1]
+        """
+        b = self.batch_size
+        if mask is None:
+            mask = torch.ones(b, dtype=torch.bool, device=self.device)
+        elif mask.shape != (b,) or mask.dtype != torch.bool:
+            raise ValueError(
+                f"mask has shape {tuple(mask.shape)} and dtype {mask.dtype}; expected bool ({b},)"
+            )
+        idx = mask.nonzero().squeeze(-1)
+        k = idx.numel()
+        if k == 0:
+            self._refresh()
+            return
+        pos = self._spawn.expand(k, -1, -1).clone()
+        if self.scenario.spawn_noise > 0:
+            noise = torch.stack(
+                [
+                    torch.rand(self.n_units, 2, generator=self._generators[i], device=self.device)
+                    for i in idx.tolist()
+                ]
+            )
+            pos = pos + (2 * noise - 1) * self.scenario.spawn_noise
+        # Settle the jittered formations so that nobody starts overlapping.
+        pos, _ = self._separate(pos, self._present.expand(k, -1).float(), 8)
+        self.pos[idx] = pos
+        self.hp[idx] = self._hp_max
+        self.shield[idx] = self._sh_max
+        for t in (self.cooldown, self.since_damage):
+            t[idx] = 0.0
+        for t in (self.target, self.last_attacker, self.fired_at, self.last_action):
+            t[idx] = -1
+        self.moving[idx] = False
+        self.move_goal[idx] = self._attack_point  # enemies attack-move there; allies set theirs
+        self.step_count[idx] = 0
+        for t in (self.terminated, self.truncated, self.won):
+            t[idx] = False
+        self._refresh()
+
+    # ------------------------------------------------------------------ stepping
+    def step(
+        self, actions: torch.Tensor, *, strict: bool = True, name: str = "actions"
+    ) -> dict[str, torch.Tensor]:
+        """Advances every battle by one step (``STEP_SECONDS``) under the allies' actions.
+
+        Battles that are already done are frozen: they do not change and report reward 0 and
+        their done flags again until they are reset.
+
+        Args:
+            actions: int ``[B, N]``, one action per allied slot.
+
+        Keyword Args:
+            strict: raise ``ValueError`` on an action the mask forbids; if ``False``, such an action
+                becomes stop (live unit) or no-op (dead unit), as smaclite does.
+            name: how the actions are called in error messages.
+
+        Returns:
+            ``reward`` float ``[B]``, ``terminated``, ``truncated``, ``won`` bool ``[B]``.
+
+        Examples:
+            >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+            >>> core = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=2)
+            >>> out = core.step(torch.tensor([[1, 2, 3, 4, 5]] * 2))  # stop, north, south, east, west
+            >>> sorted(out), out["reward"].shape
+            (['reward', 'terminated', 'truncated', 'won'], torch.Size([2]))
+        """
+        actions = self._check_actions(actions, strict, name)
+        n = self.n_allies
+        active = ~self.done
+        active_u = active.unsqueeze(-1)
+        prev_alive = self.hp > 0
+        prev_health = self.hp + self.shield
+        self._apply_orders(actions, active)
+        self.fired_at.fill_(-1)
+        for _ in range(self.scenario.substeps):
+            self._tick(active_u)
+
+        alive = self.hp > 0
+        # SMAC's reward_battle: the drop in (hp + shield) of units alive at the start of the step
+        # (a unit that died counts its whole previous health; shield regeneration counts negative).
+        lost = (prev_health - self.hp - self.shield) * prev_alive
+        died = (prev_alive & ~alive).float()
+        dealt, kills = lost[:, n:].sum(-1), died[:, n:].sum(-1)
+        taken, deaths = lost[:, :n].sum(-1), died[:, :n].sum(-1)
+        s = self.scenario
+        if s.reward_only_positive:
+            reward = (dealt + s.reward_death_value * kills).abs()
+        else:
+            reward = (
+                dealt
+                + s.reward_death_value * kills
+                - s.reward_negative_scale * (taken + s.reward_death_value * deaths)
+            )
+        allies_left, enemies_left = alive[:, :n].any(-1), alive[:, n:].any(-1)
+        won = active & allies_left & ~enemies_left
+        lost_battle = active & ~allies_left & enemies_left
+        terminated = active & ~(allies_left & enemies_left)  # a win, a defeat or a draw
+        reward = reward + s.reward_win * won + s.reward_defeat * lost_battle
+        reward = torch.where(active, reward / self._reward_div, 0.0)
+        self.step_count += active
+        truncated = active & ~terminated & (self.step_count >= s.episode_limit)
+        self.terminated |= terminated
+        self.truncated |= truncated
+        self.won |= won
+        self.last_action = torch.where(active_u, actions, self.last_action)
+        self._refresh()
+        return {
+            "reward": reward,
+            "terminated": self.terminated.clone(),
+            "truncated": self.truncated.clone(),
+            "won": won,
+        }
+
+    def _check_actions(self, actions: torch.Tensor, strict: bool, name: str) -> torch.Tensor:
+        shape = (self.batch_size, self.n_allies)
+        if not isinstance(actions, torch.Tensor):
+            raise ValueError(f"{name}={actions!r}; expected an int tensor of shape {shape}")
+        if tuple(actions.shape) != shape:
+            raise ValueError(
+                f"{name} has shape {tuple(actions.shape)}; expected {shape} (battles, allied slots)"
+            )
+        if actions.dtype.is_floating_point or actions.dtype.is_complex or actions.dtype == torch.bool:
+            raise ValueError(f"{name} has dtype {actions.dtype}; expected an integer dtype")
+        actions = actions.to(device=self.device, dtype=torch.long)
+        out_of_range = (actions < 0) | (actions >= self.n_actions)
+        if out_of_range.any():
+            b, i = out_of_range.nonzero()[0].tolist()
+            raise ValueError(
+                f"{name}[{b}, {i}] = {actions[b, i].item()} is out of range; expected an action in [0, {self.n_actions})"
+            )
+        ok = self.action_mask.gather(-1, actions.unsqueeze(-1)).squeeze(-1) | self.done.unsqueeze(-1)
+        if strict:
+            if not ok.all():
+                b, i = (~ok).nonzero()[0].tolist()
+                allowed = self.action_mask[b, i].nonzero().squeeze(-1).tolist()
+                raise ValueError(
+                    f"{name}[{b}, {i}] = {actions[b, i].item()} is not available to agent {i} of battle {b}; "
+                    f"expected one of {allowed} (a dead agent may only no-op (0); attack 6 + j needs enemy j "
+                    f"alive and within {SHOOT_RANGE:g})"
+                )
+            return actions
+        fallback = (self.hp[:, : self.n_allies] > 0).long()  # stop if alive, no-op if dead
+        return torch.where(ok, actions, fallback)
+
+    def _apply_orders(self, actions: torch.Tensor, active: torch.Tensor) -> None:
+        n = self.n_allies
+        live = (self.hp[:, :n] > 0) & active.unsqueeze(-1)
+        is_move = live & (actions >= 2) & (actions < N_ACTIONS_NO_ATTACK)
+        is_attack = live & (actions >= N_ACTIONS_NO_ATTACK)
+        self.moving[:, :n] = is_move
+        self.move_goal[:, :n] = self.pos[:, :n] + self._action_dirs[actions]
+        self.target[:, :n] = torch.where(is_attack, actions - N_ACTIONS_NO_ATTACK + n, -1)
+
+    def _tick(self, active_u: torch.Tensor) -> None:
+        n, dt = self.n_allies, self.dt
+        pos, hp = self.pos, self.hp
+        # Distances at the start of the tick: those of the last tick's move, before its collision
+        # push (exact at the first tick of a step), so every tick computes one pairwise matrix.
+        dist = self._dist
+
+        # --- 1. attacks on the current targets (this step's orders, the AI's last choice; both
+        # only ever name live units of live attackers, see 3.), by units of battles still running
+        target = self.target
+        tc = target.clamp(min=0)
+        reach = self._reach + self._radius[tc]
+        in_reach = (target >= 0) & (dist.gather(-1, tc.unsqueeze(-1)).squeeze(-1) <= reach)
+        fire = in_reach & (self.cooldown < dt) & active_u  # the weapon gets ready during this tick
+        # On CPU a tick in which nobody fires (most ticks of a small batch) skips the hit
+        # resolution; on an accelerator the check would cost a device sync, so it always runs.
+        if self._skip_idle_ticks and not bool(fire.any()):
+            shield, damaged = self.shield, torch.zeros_like(fire)
+        else:
+            hit_damage = torch.where(fire, self._damage + self._bonus * self._armored[tc], 0.0)
+            hp, shield, by = resolve_attacks(
+                hp, self.shield, self._armor, tc, hit_damage, self._hit_slots, self._earlier
+            )
+            damaged = by >= 0
+            self.last_attacker = torch.where(damaged, by, self.last_attacker)
+            self.fired_at = torch.where(fire, target, self.fired_at)
+        # The fire time is the moment the weapon got ready (or the tick start): the remainder of the
+        # tick counts toward the next cooldown, so the attack rate is exact at any tick length.
+        self.cooldown = (self.cooldown + self._cd_max * fire - dt).clamp(min=0.0)  # (stays >= 0)
+
+        # --- 2. shields: regeneration over the part of this tick after 10 s without damage
+        since = self.since_damage * ~damaged + dt
+        self.since_damage = since
+        regen = (since - SHIELD_REGEN_DELAY).clamp(min=0.0, max=dt) * (SHIELD_REGEN_RATE * active_u)
+        alive = hp > 0
+        self.hp = hp
+        self.shield = torch.minimum(shield + regen, self._sh_max) * alive
+        act = alive & active_u
+
+        # --- 3. targets, right after the deaths of this tick. Enemies (the built-in AI): keep,
+        # else acquire, else attack-move; allies: the attack order lapses when its target dies.
+        alive_a = alive[:, :n]
+        tgt_e = target[:, n:]
+        ti = tgt_e.clamp(min=0)
+        d_ea = dist[:, n:, :n]  # [B, M, N]
+        d_cur = d_ea.gather(-1, ti.unsqueeze(-1)).squeeze(-1)
+        attacker = self.last_attacker[:, n:]
+        keep = (
+            (tgt_e >= 0)
+            & alive_a.gather(-1, ti)
+            & ((d_cur <= self._leash[n:] + self._radius[ti]) | ((ti == attacker) & (d_cur < SIGHT_RANGE)))
+        )
+        candidate = alive_a.unsqueeze(1) & (
+            (d_ea < self._scan_a) | ((attacker.unsqueeze(-1) == self._ally_ids) & (d_ea < SIGHT_RANGE))
+        )
+        best_d, best = d_ea.masked_fill(~candidate, math.inf).min(-1)
+        tgt_e = torch.where(keep, tgt_e, torch.where(best_d < math.inf, best, -1))
+        tgt_a = target[:, :n]
+        tgt_a = torch.where(alive.gather(-1, tgt_a.clamp(min=0)) & (tgt_a >= 0), tgt_a, -1)
+        target = torch.where(act, torch.cat([tgt_a, tgt_e], -1), -1)
+        self.target = target
+
+        # --- 4. movement toward the target (until within reach), the move point or the attack point
+        has_t = target >= 0
+        tc = target.clamp(min=0)
+        reach = self._reach + self._radius[tc]
+        chase = has_t & (dist.gather(-1, tc.unsqueeze(-1)).squeeze(-1) > reach)
+        walk = act & (chase | torch.where(self._is_enemy, ~has_t, self.moving))
+        # Units attacking in reach hold their ground (as in SC2): in a collision the other unit
+        # takes (almost) all of the push, so a melee unit is not shoved out of its reach.
+        give = torch.where(has_t & ~chase, _HOLD_GIVE, 1.0) * act
+        tpos = pos.gather(1, tc.unsqueeze(-1).expand(-1, -1, 2))
+        delta = torch.where(chase.unsqueeze(-1), tpos, self.move_goal) - pos
+        d = torch.linalg.vector_norm(delta, dim=-1)
+        stop = torch.where(chase, reach - _REACH_SLACK, self._arrival)
+        length = torch.minimum(self._step_len, d - stop).clamp(min=0.0)
+        pos = pos + delta * torch.where(walk, length / d.clamp(min=1e-9), 0.0).unsqueeze(-1)
+        self.pos, self._dist = self._separate(pos, give, self._passes)
+
+    def _pairwise(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``dx, dy, dist`` ``[B, U, U]`` with ``dx[b, i, j] = x_j - x_i``."""
+        x, y = pos[..., 0], pos[..., 1]
+        dx = x.unsqueeze(-2) - x.unsqueeze(-1)
+        dy = y.unsqueeze(-2) - y.unsqueeze(-1)
+        return dx, dy, torch.hypot(dx, dy)
+
+    def _separate(
+        self, pos: torch.Tensor, give: torch.Tensor, passes: int = 1
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``passes`` Jacobi passes of circle separation, each followed by the map clamp.
+
+        Args:
+            pos: ``[B, U, 2]`` positions.
+            give: ``[B, U]`` how readily each unit yields, > 0 (0: takes no part, e.g. dead). Of
+                an overlapping pair ``(i, j)``, unit ``i`` moves back by ``give_i / (give_i +
+                give_j)`` of the overlap.
+            passes: number of passes.
+
+        Returns:
+            The new positions and the pairwise distances before the first push.
+        """
+        gi, gj = give.unsqueeze(-1), give.unsqueeze(-2)
+        share = gi / (gi + gj).clamp(min=1e-9) * (gj > 0)  # [B, i, j]: i's share of the pair's overlap
+        first = None
+        for _ in range(passes):
+            x, y = pos[..., 0], pos[..., 1]
+            # The tie offset gives two units on the same point a line of centres (the lower slot
+            # goes west); a unit's own entry has dx = dy = 0 and so never pushes itself.
+            dx = x.unsqueeze(-2) - x.unsqueeze(-1) + self._tie
+            dy = y.unsqueeze(-2) - y.unsqueeze(-1)
+            dist = torch.hypot(dx, dy)
+            first = dist if first is None else first
+            scale = (self._rsum - dist).clamp(min=0.0) * share / dist.clamp(min=1e-9)
+            push = torch.cat([(scale * dx).sum(-1, keepdim=True), (scale * dy).sum(-1, keepdim=True)], -1)
+            pos = (pos - push).clamp(min=self._lo, max=self._hi)
+        return pos, first
+
+    # ------------------------------------------------------------------ observations
+    def _refresh(self) -> None:
+        """Recomputes the observation, mask, state, adjacency and metrics from the battle state."""
+        n, m, t = self.n_allies, self.n_enemies, self.n_types
+        pos, hp = self.pos, self.hp
+        b = pos.shape[0]
+        dx, dy, dist = self._pairwise(pos)
+        self._dist = dist  # exact distances for the first tick of the next step
+        alive = hp > 0
+        al = alive[:, :n]
+        al1, alf = al.unsqueeze(-1), al.unsqueeze(-1).float()
+        hpf, shf = hp * self._inv_hp_max, self.shield * self._inv_sh_max
+        probe = pos[:, :n].unsqueeze(2) + self._probe_dirs  # [B, N, 4, 2]
+        can_move = ((probe >= 0) & (probe < self._size)).all(-1) & al1
+        d_e = dist[:, :n, n:]  # [B, N, M]
+        seen_e = al1 & alive[:, None, n:] & (d_e < SIGHT_RANGE)
+        attackable = seen_e & (d_e <= SHOOT_RANGE)
+        self.action_mask = torch.cat([~al1, al1, can_move, attackable], -1)
+
+        # The observation is filled block by block into one buffer; every feature of a unit that is
+        # not seen (or of a dead observer) stays 0. Features are those of SMAC: see the class doc.
+        obs = pos.new_zeros(b, n, self.obs_size)
+        obs[..., :4] = can_move
+        fe = 6 + t
+        enemy = obs[..., 4 : 4 + m * fe].unflatten(-1, (m, fe))
+        se = seen_e.float()
+        near = se / SIGHT_RANGE
+        enemy[..., 0] = attackable
+        enemy[..., 1] = d_e * near
+        enemy[..., 2] = dx[:, :n, n:] * near
+        enemy[..., 3] = dy[:, :n, n:] * near
+        enemy[..., 4] = hpf[:, None, n:] * se
+        enemy[..., 5] = shf[:, None, n:] * se
+        enemy[..., 6:] = self._onehot[n:] * se.unsqueeze(-1)
+        if n > 1:
+            fa = fe + (self.n_actions if self.scenario.obs_last_action else 0)
+            ally = obs[..., 4 + m * fe : 4 + m * fe + (n - 1) * fa].unflatten(-1, (n - 1, fa))
+            others = self._others  # [N, N - 1]: the other allies of each ally, in slot order
+            rel = pos[:, others] - pos[:, :n].unsqueeze(2)  # [B, N, N - 1, 2]
+            d_a = torch.linalg.vector_norm(rel, dim=-1)
+            sa = (al1 & alive[:, others] & (d_a < SIGHT_RANGE)).float()
+            near = (sa / SIGHT_RANGE).unsqueeze(-1)
+            ally[..., 0] = sa
+            ally[..., 1] = d_a * near.squeeze(-1)
+            ally[..., 2:4] = rel * near
+            ally[..., 4] = hpf[:, others] * sa
+            ally[..., 5] = shf[:, others] * sa
+            ally[..., 6 : 6 + t] = self._onehot[others] * sa.unsqueeze(-1)
+            if self.scenario.obs_last_action:
+                ally[..., fe:] = self._last_action_onehot()[:, others] * sa.unsqueeze(-1)
+        own = obs[..., -(2 + t) :]
+        own[..., 0] = hpf[:, :n] * alf.squeeze(-1)
+        own[..., 1] = shf[:, :n] * alf.squeeze(-1)
+        own[..., 2:] = self._onehot[:n] * alf
+        self.observation = obs
+
+        xy = (pos - self._centre) / self._size
+        cd = (self.cooldown * self._cd_state).unsqueeze(-1)
+        unit = torch.cat(
+            [hpf.unsqueeze(-1), shf.unsqueeze(-1), self._onehot.expand(b, -1, -1)], -1
+        )  # [B, U, 2+T]
+        ally_state = torch.cat([unit[:, :n, :1], cd[:, :n], xy[:, :n], unit[:, :n, 1:]], -1)
+        enemy_state = torch.cat([unit[:, n:, :1], xy[:, n:], unit[:, n:, 1:]], -1)
+        parts = [(ally_state * alf).flatten(1), (enemy_state * alive[:, n:, None].float()).flatten(1)]
+        if self.scenario.state_last_action:
+            parts.append(self._last_action_onehot().flatten(1))
+        self.state = torch.cat(parts, -1)
+        self.adjacency = al1 & al.unsqueeze(-2) & (dist[:, :n, :n] < SIGHT_RANGE) & self._offdiag[:n, :n]
+        self.alive = al
+        team = hp + self.shield
+        self.ally_hp_loss = 1.0 - team[:, :n].sum(-1) / self._ally_total
+        self.enemy_hp_loss = 1.0 - team[:, n:].sum(-1) / self._enemy_total
+
+    def _last_action_onehot(self) -> torch.Tensor:
+        la = self.last_action
+        return torch.nn.functional.one_hot(la.clamp(min=0), self.n_actions).float() * (la >= 0).unsqueeze(-1)
+
+    # ------------------------------------------------------------------ helpers
+    def ally_types(self) -> torch.Tensor:
+        """int64 ``[N]``: unit type index of every allied slot (-1 for absent slots).
+
+        Examples:
+            >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+            >>> SkirmishCore(SkirmishScenario.from_name("1s4z_vs_2s3z"), max_allies=6).ally_types().tolist()
+            [0, 1, 1, 1, 1, -1]
+        """
+        return self.unit_type[: self.n_allies]
+
+    def __repr__(self) -> str:
+        return (
+            f"SkirmishCore({self.scenario.name}, batch_size={self.batch_size}, n_allies={self.n_allies}, "
+            f"n_enemies={self.n_enemies}, device={self.device})"
+        )

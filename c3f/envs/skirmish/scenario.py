@@ -1,0 +1,236 @@
+"""The skirmish scenario: a frozen, picklable description of one battle setting (a task config).
+
+Examples:
+    >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+    >>> s = SkirmishScenario.from_name("1s4z_vs_2s3z")
+    >>> s.allies, s.name, s.n_allies, s.n_enemies
+    (('stalker', 'zealot', 'zealot', 'zealot', 'zealot'), '1s4z_vs_2s3z', 5, 5)
+    >>> s.with_ally_type(0, "zealot").name
+    '0s5z_vs_2s3z'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from c3f.envs.skirmish.units import UNIT_TYPES
+
+__all__ = ["SkirmishScenario"]
+
+_NAME = re.compile(r"^(\d+)s(\d+)z_vs_(\d+)s(\d+)z$")
+
+
+def _team(value: Any, arg: str) -> tuple[str, ...]:
+    if isinstance(value, str) or not isinstance(value, Sequence) or len(value) == 0:
+        raise ValueError(
+            f"{arg}={value!r}; expected a non-empty sequence of unit names from {list(UNIT_TYPES)}"
+        )
+    bad = [v for v in value if v not in UNIT_TYPES]
+    if bad:
+        raise ValueError(
+            f"{arg}={tuple(value)!r} has unknown unit types {bad}; expected names from {list(UNIT_TYPES)}"
+        )
+    return tuple(value)
+
+
+def _point(value: Any, arg: str, size: tuple[float, float]) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{arg}={value!r}; expected an (x, y) pair of numbers") from None
+    if not (0.0 <= x <= size[0] and 0.0 <= y <= size[1]):
+        raise ValueError(
+            f"{arg}={value!r} lies outside the map; expected 0 <= x <= {size[0]} and 0 <= y <= {size[1]}"
+        )
+    return (x, y)
+
+
+@dataclass(frozen=True)
+class SkirmishScenario:
+    """One battle setting: the two teams, the map, the episode limit and the reward constants.
+
+    The map is an open rectangle (SMAC's 2s3z-style arena, no terrain); allies spawn around
+    ``ally_spawn``, enemies around ``enemy_spawn`` and attack-move to ``attack_point``.
+
+    Args:
+        allies: the unit type of every allied slot, e.g. ``("stalker", "stalker", "zealot", ...)``.
+        enemies: the unit type of every enemy slot.
+        episode_limit: steps after which the episode is truncated (SMAC: 120 for 2s3z).
+        map_size: ``(width, height)`` of the arena in map units.
+        ally_spawn: centre of the allied formation.
+        enemy_spawn: centre of the enemy formation.
+        attack_point: where the enemy AI attack-moves to (default: ``ally_spawn``).
+        spawn_noise: every unit's spawn point is shifted by an offset drawn uniformly from
+            ``[-spawn_noise, spawn_noise]^2`` (the only randomness of the env; 0 for fixed spawns).
+        ally_positions: explicit spawn points, one per ally, instead of the formation.
+        enemy_positions: explicit spawn points, one per enemy.
+        substeps: integration ticks per env step, each ``STEP_SECONDS / substeps`` long. The
+            default 8 is SC2's own clock (one tick per game loop, 22.4 Hz): the built-in AI reacts,
+            and idle allies wait for their next order, on that clock. Fewer ticks run
+            proportionally faster but bias battles toward the agents (the time an ally idles after
+            its target dies, and the AI's reaction time, grow with the tick), so win rates measured
+            at different ``substeps`` are not comparable.
+        reward_only_positive: SMAC's flag; ``False`` (the paper's choice) subtracts damage taken.
+        reward_death_value: reward per enemy killed (and, times ``reward_negative_scale``, the
+            penalty per ally lost).
+        reward_win: bonus for winning.
+        reward_defeat: bonus (usually <= 0) for losing.
+        reward_negative_scale: weight of the damage-taken terms.
+        reward_scale: divide every reward by ``max_reward / reward_scale_rate`` as SMAC does.
+        reward_scale_rate: see ``reward_scale``.
+        obs_last_action: append every visible ally's last action (one-hot) to its observation
+            features (SMAC's ``obs_last_action``; off by default, as in SMAC).
+        state_last_action: append every ally's last action (one-hot) to the state (SMAC default).
+
+    Examples:
+        >>> s = SkirmishScenario(allies=("stalker", "zealot"), enemies=("zealot",), episode_limit=60)
+        >>> s.name, s.n_allies, s.n_enemies, s.substeps
+        ('1s1z_vs_0s1z', 2, 1, 8)
+        >>> SkirmishScenario(allies=("stalker",), enemies=("marine",))
+        Traceback (most recent call last):
+        ...
+        ValueError: enemies=('marine',) has unknown unit types ['marine']; expected names from ['stalker', 'zealot']
+    """
+
+    allies: tuple[str, ...]
+    enemies: tuple[str, ...]
+    episode_limit: int = 120
+    map_size: tuple[float, float] = (32.0, 32.0)
+    ally_spawn: tuple[float, float] = (9.0, 16.0)
+    enemy_spawn: tuple[float, float] = (23.0, 16.0)
+    attack_point: tuple[float, float] | None = None
+    spawn_noise: float = 0.5
+    ally_positions: tuple[tuple[float, float], ...] | None = None
+    enemy_positions: tuple[tuple[float, float], ...] | None = None
+    substeps: int = 8
+    reward_only_positive: bool = False
+    reward_death_value: float = 10.0
+    reward_win: float = 200.0
+    reward_defeat: float = 0.0
+    reward_negative_scale: float = 0.5
+    reward_scale: bool = True
+    reward_scale_rate: float = 20.0
+    obs_last_action: bool = False
+    state_last_action: bool = True
+
+    def __post_init__(self) -> None:
+        # Normalise sequences to tuples so that configs are hashable, comparable and picklable.
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        put("allies", _team(self.allies, "allies"))
+        put("enemies", _team(self.enemies, "enemies"))
+        if (
+            not isinstance(self.episode_limit, int)
+            or isinstance(self.episode_limit, bool)
+            or self.episode_limit < 1
+        ):
+            raise ValueError(f"episode_limit={self.episode_limit!r}; expected an int >= 1")
+        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or self.substeps < 1:
+            raise ValueError(f"substeps={self.substeps!r}; expected an int >= 1")
+        try:
+            w, h = (float(v) for v in self.map_size)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"map_size={self.map_size!r}; expected a (width, height) pair of numbers"
+            ) from None
+        if not (w > 0 and h > 0 and math.isfinite(w) and math.isfinite(h)):
+            raise ValueError(f"map_size={self.map_size!r}; expected a finite, positive width and height")
+        put("map_size", (w, h))
+        put("ally_spawn", _point(self.ally_spawn, "ally_spawn", (w, h)))
+        put("enemy_spawn", _point(self.enemy_spawn, "enemy_spawn", (w, h)))
+        if self.attack_point is not None:
+            put("attack_point", _point(self.attack_point, "attack_point", (w, h)))
+        if not (isinstance(self.spawn_noise, int | float) and 0.0 <= self.spawn_noise < math.inf):
+            raise ValueError(f"spawn_noise={self.spawn_noise!r}; expected a finite number >= 0")
+        for arg, team in (("ally_positions", self.allies), ("enemy_positions", self.enemies)):
+            value = getattr(self, arg)
+            if value is None:
+                continue
+            if isinstance(value, str) or not isinstance(value, Sequence) or len(value) != len(team):
+                raise ValueError(f"{arg}={value!r}; expected {len(team)} (x, y) points, one per unit")
+            put(arg, tuple(_point(p, f"{arg}[{i}]", (w, h)) for i, p in enumerate(value)))
+        if not (self.reward_scale_rate > 0):
+            raise ValueError(f"reward_scale_rate={self.reward_scale_rate!r}; expected a number > 0")
+        if not (self.reward_negative_scale >= 0):
+            raise ValueError(f"reward_negative_scale={self.reward_negative_scale!r}; expected a number >= 0")
+
+    @classmethod
+    def from_name(cls, name: str, **kwargs: Any) -> SkirmishScenario:
+        """The scenario of a SMAC-style name ``"<a>s<b>z_vs_<c>s<d>z"`` (stalkers first, as SMAC sorts them).
+
+        Args:
+            name: e.g. ``"2s3z_vs_2s4z"``.
+            **kwargs: any other field of :class:`SkirmishScenario`.
+
+        Examples:
+            >>> SkirmishScenario.from_name("2s3z_vs_2s4z", episode_limit=150).enemies
+            ('stalker', 'stalker', 'zealot', 'zealot', 'zealot', 'zealot')
+        """
+        match = _NAME.match(name) if isinstance(name, str) else None
+        if match is None:
+            raise ValueError(f"name={name!r}; expected '<a>s<b>z_vs_<c>s<d>z', e.g. '2s3z_vs_2s3z'")
+        a_s, a_z, e_s, e_z = (int(g) for g in match.groups())
+        return cls(
+            allies=("stalker",) * a_s + ("zealot",) * a_z,
+            enemies=("stalker",) * e_s + ("zealot",) * e_z,
+            **kwargs,
+        )
+
+    @property
+    def name(self) -> str:
+        """The SMAC-style name of the team compositions.
+
+        Examples:
+            >>> SkirmishScenario(allies=("zealot", "stalker"), enemies=("stalker",)).name
+            '1s1z_vs_1s0z'
+        """
+
+        def short(team: tuple[str, ...]) -> str:
+            return f"{team.count('stalker')}s{team.count('zealot')}z"
+
+        return f"{short(self.allies)}_vs_{short(self.enemies)}"
+
+    @property
+    def n_allies(self) -> int:
+        """Number of allied units.
+
+        Examples:
+            >>> SkirmishScenario.from_name("2s3z_vs_2s4z").n_allies
+            5
+        """
+        return len(self.allies)
+
+    @property
+    def n_enemies(self) -> int:
+        """Number of enemy units.
+
+        Examples:
+            >>> SkirmishScenario.from_name("2s3z_vs_2s4z").n_enemies
+            6
+        """
+        return len(self.enemies)
+
+    def with_ally_type(self, slot: int, new_type: str) -> SkirmishScenario:
+        """This scenario with the allied unit in ``slot`` replaced by a ``new_type`` unit.
+
+        Args:
+            slot: the allied slot, ``0 <= slot < n_allies``.
+            new_type: a unit name from :data:`~c3f.envs.skirmish.units.UNIT_TYPES`.
+
+        Examples:
+            >>> SkirmishScenario.from_name("2s3z_vs_2s3z").with_ally_type(4, "stalker").allies
+            ('stalker', 'stalker', 'zealot', 'zealot', 'stalker')
+        """
+        if not isinstance(slot, int) or isinstance(slot, bool) or not 0 <= slot < self.n_allies:
+            raise ValueError(f"slot={slot!r}; expected an int in [0, {self.n_allies})")
+        if new_type not in UNIT_TYPES:
+            raise ValueError(f"new_type={new_type!r}; expected one of {list(UNIT_TYPES)}")
+        allies = list(self.allies)
+        allies[slot] = new_type
+        return dataclasses.replace(self, allies=tuple(allies))
