@@ -20,27 +20,16 @@ Run:
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
 import torch
+from common import machine_description
 
 from c3f.modules import CoordinationGraph, brute_force_argmax, joint_q, max_plus
 from c3f.testing import reference_max_plus
 
 SIZES = [(1, 5, 5), (1, 8, 5), (3200, 5, 5), (3200, 8, 5), (3840, 5, 11)]
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def seconds_per_call(fn, min_time: float = 0.5, repeats: int = 5) -> float:
@@ -77,10 +66,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    print(
-        f"machine: {cpu_name()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}, "
-        f"python {platform.python_version()}\nfull graph, N(0, 1) factors, 8 iterations, anytime\n"
-    )
+    print(machine_description())
+    print("full graph, N(0, 1) factors, 8 iterations, anytime\n")
     header = "| B | n | A | variant | µs / call | joint actions / s | speed-up | same action | same value |"
     print(header)
     print("|---" * (header.count("|") - 1) + "|")

@@ -20,6 +20,7 @@ import argparse
 import time
 
 import torch
+from common import machine_description
 
 from c3f.envs.skirmish import SkirmishCore, SkirmishEnv, SkirmishScenario
 
@@ -90,7 +91,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    print(f"task {args.task}, device {device}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print(machine_description())
+    print(f"task {args.task}, device {device}; baseline (not measured here: smaclite is not on PyPI): ")
+    print("smaclite runs 2s3z at ~49 steps/s on a 2-core CPU (reference/envs.md)")
     print(f"{'substeps':>8} {'B':>7} {'core env-steps/s':>17} {'TorchRL env-steps/s':>20}")
     for substeps in args.substeps:
         kwargs = {} if substeps is None else {"substeps": substeps}
