@@ -21,17 +21,28 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
-from collections.abc import Hashable, Mapping
+from collections.abc import Collection, Hashable, Mapping
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
 
-__all__ = ["FAMILIES", "Task", "TaskSequence", "families", "make_task", "task_sequence", "tasks"]
+__all__ = [
+    "FAMILIES",
+    "Task",
+    "TaskSequence",
+    "families",
+    "make_task",
+    "replace_slot_type",
+    "task_sequence",
+    "tasks",
+]
 
 #: family name -> module that defines ``TASKS``, ``SEQUENCES`` and ``make_env``.
 FAMILIES: dict[str, str] = {
     "matrix": "c3f.envs.matrix_games",
+    "navigation": "c3f.envs.navigation.tasks",
     "skirmish": "c3f.envs.skirmish.tasks",
 }
 
@@ -116,3 +127,29 @@ def task_sequence(family: str, key: Hashable, **env_kwargs: Any) -> TaskSequence
         tuple(make_task(family, n, **env_kwargs) for n in train_names),
         make_task(family, test_name, **env_kwargs),
     )
+
+
+def replace_slot_type(config: Any, field_name: str, slot: int, new_type: str, types: Collection[str]) -> Any:
+    """The substitution rule of every family: ``config`` with the robot (unit) type in ``slot`` of its
+    tuple field ``field_name`` replaced by ``new_type`` -- same world, one team member swapped.
+
+    The families' ``substitute(config, slot, new_type)`` hooks call this on their frozen configs.
+
+    Raises:
+        ValueError: ``slot`` outside the team or ``new_type`` not in ``types``.
+
+    Examples:
+        >>> from dataclasses import dataclass
+        >>> @dataclass(frozen=True)
+        ... class Team:
+        ...     members: tuple[str, ...]
+        >>> replace_slot_type(Team(("a", "a")), "members", 1, "b", {"a", "b"})
+        Team(members=('a', 'b'))
+    """
+    members = list(getattr(config, field_name))
+    if not isinstance(slot, int) or isinstance(slot, bool) or not 0 <= slot < len(members):
+        raise ValueError(f"slot={slot!r}; expected an int in [0, {len(members)})")
+    if new_type not in types:
+        raise ValueError(f"new_type={new_type!r}; expected one of {sorted(types)}")
+    members[slot] = new_type
+    return dataclasses.replace(config, **{field_name: tuple(members)})
