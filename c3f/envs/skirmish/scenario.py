@@ -11,13 +11,13 @@ Examples:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from c3f.envs.registry import replace_slot_type
 from c3f.envs.skirmish.units import UNIT_TYPES
 
 __all__ = ["SkirmishScenario"]
@@ -227,10 +227,4 @@ class SkirmishScenario:
             >>> SkirmishScenario.from_name("2s3z_vs_2s3z").with_ally_type(4, "stalker").allies
             ('stalker', 'stalker', 'zealot', 'zealot', 'stalker')
         """
-        if not isinstance(slot, int) or isinstance(slot, bool) or not 0 <= slot < self.n_allies:
-            raise ValueError(f"slot={slot!r}; expected an int in [0, {self.n_allies})")
-        if new_type not in UNIT_TYPES:
-            raise ValueError(f"new_type={new_type!r}; expected one of {list(UNIT_TYPES)}")
-        allies = list(self.allies)
-        allies[slot] = new_type
-        return dataclasses.replace(self, allies=tuple(allies))
+        return replace_slot_type(self, "allies", slot, new_type, UNIT_TYPES)
