@@ -27,6 +27,9 @@ __all__ = ["brute_force_argmax", "joint_q", "max_plus"]
 # sender's actions in a loop of A small ops instead of materialising the tensor: at a training
 # batch (B = 3200) the loop is ~2x faster, at acting size (B = 1) the single op is ~5x faster.
 _LOOP_OVER_SENDER_ACTIONS_ABOVE = 1 << 16
+# Compiled, the fused add + max is 2x faster than the loop at A = 5 (B = 3200) but 20x slower at
+# A = 11 (B = 3840): inductor's reduction over the non-innermost sender dim does not vectorise.
+_COMPILED_FUSE_UP_TO_ACTIONS = 8
 _BRUTE_FORCE_MAX_JOINT_ACTIONS = 10**6
 
 
@@ -100,7 +103,8 @@ def _edge_weights(edge_mask: torch.Tensor | None, n_edges: int, like: torch.Tens
 def _joint_values(
     utilities: torch.Tensor,
     payoffs: torch.Tensor,
-    graph: CoordinationGraph,
+    edges_from: torch.Tensor,
+    edges_to: torch.Tensor,
     actions: torch.Tensor,
     edge_weights: torch.Tensor,
 ) -> torch.Tensor:
@@ -110,11 +114,12 @@ def _joint_values(
     device = utilities.device
     utility_index = actions + torch.arange(n, device=device) * a
     value = utilities.reshape(b, n * a).gather(1, utility_index.reshape(b, k * n)).view(b, k, n).mean(-1)
-    n_edges = graph.n_edges
+    n_edges = edges_from.shape[0]
     if n_edges:
-        ef, et = graph.edges_from.to(device), graph.edges_to.to(device)
         payoff_index = (
-            torch.arange(n_edges, device=device) * (a * a) + actions[..., ef] * a + actions[..., et]
+            torch.arange(n_edges, device=device) * (a * a)
+            + actions[..., edges_from] * a
+            + actions[..., edges_to]
         )
         edge_values = payoffs.reshape(b, n_edges * a * a).gather(1, payoff_index.reshape(b, k * n_edges))
         value = value + (edge_values.view(b, k, n_edges) * edge_weights[:, None, :]).sum(-1)
@@ -155,7 +160,8 @@ def joint_q(
     u = utilities.reshape(b, n, a)
     p = payoffs.reshape(b, n_edges, a, a)
     weights = _edge_weights(None if edge_mask is None else edge_mask.reshape(b, n_edges), n_edges, u)
-    return _joint_values(u, p, graph, actions.reshape(b, 1, n), weights).reshape(batch)
+    ef, et = graph.edges_from.to(u.device), graph.edges_to.to(u.device)
+    return _joint_values(u, p, ef, et, actions.reshape(b, 1, n), weights).reshape(batch)
 
 
 def _masked_argmax(utilities: torch.Tensor, action_mask: torch.Tensor | None) -> torch.Tensor:
@@ -209,14 +215,66 @@ def _pass_messages(
     return torch.stack(beliefs)
 
 
-_compiled_pass_messages = None
+def _solve(
+    utilities: torch.Tensor,
+    payoffs: torch.Tensor,
+    mask: torch.Tensor | None,
+    edges: torch.Tensor | None,
+    senders: torch.Tensor,
+    receivers: torch.Tensor,
+    reverse: torch.Tensor,
+    edges_from: torch.Tensor,
+    edges_to: torch.Tensor,
+    iterations: int,
+    anytime: bool,
+    normalize: bool,
+    compiled: bool,
+) -> torch.Tensor:
+    """Max-plus on validated, flat inputs ``[B, n, A]``, ``[B, E, A, A]``; returns ``[B, n]``.
+
+    All tensor work of :func:`max_plus` is here, so that ``compile=True`` compiles all of it.
+    """
+    b, n, a = utilities.shape
+    dtype = utilities.dtype
+    weights = _edge_weights(edges, edges_from.shape[0], utilities)  # [B, E]
+
+    # Scaled factors of eq. (2); beliefs start as the (masked) utilities.
+    prior = utilities / n
+    if mask is not None:
+        prior = prior.masked_fill(~mask, -math.inf)
+    p = payoffs * weights[..., None, None]
+    directed = torch.cat([p, p.transpose(-1, -2)], dim=1)  # [B, 2E, A_sender, A_receiver]
+    if compiled:  # inductor fuses add + max into one kernel, fast for few actions only
+        loop = a > _COMPILED_FUSE_UP_TO_ACTIONS
+    else:
+        loop = directed.numel() > _LOOP_OVER_SENDER_ACTIONS_ABOVE
+    if loop:  # contiguous [A_sender, B, 2E, A_receiver] slices for the loop over sender actions
+        directed = directed.permute(2, 0, 1, 3).contiguous()
+    norm_weights = None
+    if normalize and mask is not None:
+        receiver_available = mask.index_select(1, receivers).to(dtype)  # [B, 2E, A]
+        norm_weights = receiver_available / receiver_available.sum(-1, keepdim=True)
+    active = None if edges is None else torch.cat([edges, edges], dim=1).unsqueeze(-1).to(dtype)
+
+    beliefs = _pass_messages(
+        prior, directed, senders, receivers, reverse, norm_weights, active, iterations, normalize, loop
+    )
+    candidates = beliefs.argmax(-1).transpose(0, 1)  # [B, I, n]
+    if not anytime:
+        return candidates[:, -1]
+    values = _joint_values(utilities, payoffs, edges_from, edges_to, candidates, weights)
+    best = values.argmax(1)  # the first best on ties, like a strict ">" running maximum
+    return candidates[torch.arange(b, device=utilities.device), best]
 
 
-def _get_compiled_pass_messages():
-    global _compiled_pass_messages
-    if _compiled_pass_messages is None:
-        _compiled_pass_messages = torch.compile(_pass_messages, dynamic=False)
-    return _compiled_pass_messages
+_compiled_solve = None
+
+
+def _get_compiled_solve():
+    global _compiled_solve
+    if _compiled_solve is None:
+        _compiled_solve = torch.compile(_solve, dynamic=False)
+    return _compiled_solve
 
 
 @torch.no_grad()
@@ -256,9 +314,9 @@ def max_plus(
         iterations: number of message-passing iterations (>= 0; 0 gives the utility argmax).
         anytime: keep the best joint action seen instead of the last iteration's.
         normalize: normalise messages after each iteration.
-        compile: run the message passing through ``torch.compile`` (one compilation per input
-            shape, some seconds each; then several times faster, most at small batches). The
-            result is the same up to float rounding.
+        compile: run it through ``torch.compile`` (one compilation per input shape and mask
+            combination, seconds each; then several times faster). The result is the same up to
+            float rounding.
 
     Returns:
         int64 ``[*B, n]`` joint actions.
@@ -284,38 +342,25 @@ def max_plus(
         return _masked_argmax(utilities, action_mask)
 
     b = math.prod(batch)
-    dtype = utilities.dtype
-    utilities, payoffs = utilities.reshape(b, n, a), payoffs.reshape(b, n_edges, a, a)
-    mask = None if action_mask is None else action_mask.reshape(b, n, a)
-    edges = None if edge_mask is None else edge_mask.reshape(b, n_edges)
-    weights = _edge_weights(edges, n_edges, utilities)  # [B, E]
-
-    # Scaled factors of eq. (2); beliefs start as the (masked) utilities.
-    prior = utilities / n
-    if mask is not None:
-        prior = prior.masked_fill(~mask, -math.inf)
-    p = payoffs * weights[..., None, None]
-    senders, receivers, reverse = graph.directed_edges(utilities.device)
-    directed = torch.cat([p, p.transpose(-1, -2)], dim=1)  # [B, 2E, A_sender, A_receiver]
-    loop = directed.numel() > _LOOP_OVER_SENDER_ACTIONS_ABOVE
-    if loop:  # contiguous [A_sender, B, 2E, A_receiver] slices for the loop over sender actions
-        directed = directed.permute(2, 0, 1, 3).contiguous()
-    norm_weights = None
-    if normalize and mask is not None:
-        receiver_available = mask.index_select(1, receivers).to(dtype)  # [B, 2E, A]
-        norm_weights = receiver_available / receiver_available.sum(-1, keepdim=True)
-    active = None if edges is None else torch.cat([edges, edges], dim=1).unsqueeze(-1).to(dtype)
-
-    pass_messages = _get_compiled_pass_messages() if compile else _pass_messages
-    beliefs = pass_messages(
-        prior, directed, senders, receivers, reverse, norm_weights, active, iterations, normalize, loop
+    device = utilities.device
+    senders, receivers, reverse = graph.directed_edges(device)
+    solve = _get_compiled_solve() if compile else _solve
+    actions = solve(
+        utilities.reshape(b, n, a),
+        payoffs.reshape(b, n_edges, a, a),
+        None if action_mask is None else action_mask.reshape(b, n, a),
+        None if edge_mask is None else edge_mask.reshape(b, n_edges),
+        senders,
+        receivers,
+        reverse,
+        senders[:n_edges],  # = graph.edges_from on the device
+        receivers[:n_edges],  # = graph.edges_to
+        iterations,
+        anytime,
+        normalize,
+        compile,
     )
-    candidates = beliefs.argmax(-1).transpose(0, 1)  # [B, I, n]
-    if not anytime:
-        return candidates[:, -1].reshape(*batch, n)
-    values = _joint_values(utilities, payoffs, graph, candidates, weights)
-    best = values.argmax(1)  # the first best on ties, like a strict ">" running maximum
-    return candidates[torch.arange(b, device=utilities.device), best].reshape(*batch, n)
+    return actions.reshape(*batch, n)
 
 
 @torch.no_grad()

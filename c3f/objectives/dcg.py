@@ -227,7 +227,8 @@ class DCGLoss(LossModule):
         delay_value: keep target parameters (update them with ``SoftUpdate``/``HardUpdate``).
         loss_function: ``"l2"``, ``"smooth_l1"`` or ``"l1"``.
         use_edge_mask: read the per-step adjacency (``tensor_keys.adjacency``) for a dynamic graph.
-        iterations, anytime: max-plus settings for the bootstrap action.
+        iterations, anytime, compile: max-plus settings for the bootstrap action
+            (see :func:`~c3f.modules.max_plus`).
 
     Returns (forward):
         ``TensorDict(loss, td_error_abs, q_value, target_value)`` with batch size ``[]``.
@@ -304,6 +305,7 @@ class DCGLoss(LossModule):
         use_edge_mask: bool = False,
         iterations: int = 8,
         anytime: bool = True,
+        compile: bool = False,
     ) -> None:
         if not isinstance(value_network, DCGValueNetwork):
             raise ValueError(f"value_network is a {type(value_network).__name__}; expected a DCGValueNetwork")
@@ -312,7 +314,7 @@ class DCGLoss(LossModule):
         super().__init__()
         self.delay_value, self.loss_function, self.use_edge_mask = delay_value, loss_function, use_edge_mask
         self.graph = value_network.graph
-        self.max_plus_kwargs = {"iterations": iterations, "anytime": anytime}
+        self.max_plus_kwargs = {"iterations": iterations, "anytime": anytime, "compile": compile}
         self.convert_to_functional(value_network, "value_network", create_target_params=delay_value)
         self._state_value = value_network.state_value_head is not None
         self._network_in_keys = list(value_network.in_keys)
