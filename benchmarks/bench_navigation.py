@@ -63,8 +63,13 @@ _POOL = 64  # pre-drawn random action steps, cycled
 
 def torchrl_runner(n_robots: int, batch: int):
     env = NavigationEnv(TASKS[TASK_OF[n_robots]], batch_size=[batch], seed=0)
+    return _step_and_maybe_reset_runner(env, env.n_actions, batch, n_robots)
+
+
+def _step_and_maybe_reset_runner(env, n_actions: int, batch: int, n_agents: int):
+    """Steps a TorchRL env with pre-drawn random actions, as a collector does."""
     gen = torch.Generator().manual_seed(0)
-    actions = torch.randint(0, env.n_actions, (_POOL, batch, n_robots), generator=gen)
+    actions = torch.randint(0, n_actions, (_POOL, batch, n_agents), generator=gen)
     state = {"td": env.reset(), "i": 0}
 
     def run(k: int) -> None:
@@ -123,20 +128,9 @@ def vmas_torchrl_runner(n_agents: int, batch: int):
     env = VmasEnv(
         "navigation", num_envs=batch, continuous_actions=False, n_agents=n_agents, device="cpu", seed=0
     )
-    gen = torch.Generator().manual_seed(0)
-    n_actions = env.full_action_spec["agents", "action"].space.n
-    actions = torch.randint(0, n_actions, (_POOL, batch, n_agents), generator=gen)
-    state = {"td": env.reset(), "i": 0}
-
-    def run(k: int) -> None:
-        td, i = state["td"], state["i"]
-        for _ in range(k):
-            td["agents", "action"] = actions[i % _POOL]
-            _, td = env.step_and_maybe_reset(td)
-            i += 1
-        state["td"], state["i"] = td, i
-
-    return run
+    return _step_and_maybe_reset_runner(
+        env, env.full_action_spec["agents", "action"].space.n, batch, n_agents
+    )
 
 
 def main() -> None:

@@ -1,4 +1,7 @@
-"""Reference implementations that tests and benchmarks compare c3f against.
+"""Reference implementations and fixtures that tests and benchmarks use.
+
+:func:`fake_dcg_batch` builds a replay batch ``[B, T]`` in the layout :class:`~c3f.objectives.DCGLoss`
+reads, for tests of losses and meta-updates written against c3f.
 
 :func:`reference_max_plus` is a straightforward port of the max-plus of the DCG reference
 implementation (``wendelinboehmer/dcg``, ``DeepCoordinationGraphMAC.greedy``; see
@@ -11,8 +14,66 @@ float32 joint value after every iteration. It is written for clarity of comparis
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 
-__all__ = ["reference_joint_q", "reference_max_plus"]
+__all__ = ["fake_dcg_batch", "reference_joint_q", "reference_max_plus"]
+
+
+def fake_dcg_batch(
+    batch: int,
+    time: int,
+    n_agents: int,
+    n_actions: int,
+    observation_size: int,
+    state_size: int | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> TensorDict:
+    """A random ``[batch, time]`` replay batch with the keys :class:`~c3f.objectives.DCGLoss` reads.
+
+    Random observations (and states), taken actions and rewards; all actions available; every
+    sequence starts an episode (``is_init`` at ``t = 0``) and nothing ends.
+
+    Examples:
+        >>> td = fake_dcg_batch(4, 6, n_agents=3, n_actions=5, observation_size=2)
+        >>> td["agents", "observation"].shape, td["next", "reward"].shape
+        (torch.Size([4, 6, 3, 2]), torch.Size([4, 6, 1]))
+    """
+    b, t, n = batch, time, n_agents
+
+    def step_entries() -> dict:
+        agents = TensorDict(
+            {
+                "observation": torch.randn(b, t, n, observation_size, dtype=dtype),
+                "action_mask": torch.ones(b, t, n, n_actions, dtype=torch.bool),
+            },
+            [b, t, n],
+        )
+        return {"agents": agents} | (
+            {} if state_size is None else {"state": torch.randn(b, t, state_size, dtype=dtype)}
+        )
+
+    is_init = torch.zeros(b, t, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    done = torch.zeros(b, t, 1, dtype=torch.bool)
+    td = TensorDict(
+        {
+            **step_entries(),
+            "is_init": is_init,
+            "next": TensorDict(
+                {
+                    **step_entries(),
+                    "reward": torch.randn(b, t, 1, dtype=dtype),
+                    "done": done,
+                    "terminated": done.clone(),
+                    "truncated": done.clone(),
+                },
+                [b, t],
+            ),
+        },
+        [b, t],
+    )
+    td["agents", "action"] = torch.randint(n_actions, (b, t, n))
+    return td
 
 
 def reference_joint_q(

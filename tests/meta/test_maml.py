@@ -19,45 +19,15 @@ from c3f.meta import (
 )
 from c3f.modules import CoordinationGraph, DCGValueNetwork
 from c3f.objectives import DCGLoss
+from c3f.testing import fake_dcg_batch
 
 # The tiny float64 network of the finite-difference checks; F obs, A actions, N agents, S state.
 N, A, F, S = 2, 2, 2, 3
 
 
-def _batch(b=2, t=3, n=N, a=A, f=F, dtype=torch.float64):
-    """A fake [B, T] replay batch as DCGLoss reads it (cf. tests/objectives/test_dcg_loss.py)."""
-
-    def agents():
-        return TensorDict(
-            {
-                "observation": torch.randn(b, t, n, f, dtype=dtype),
-                "action_mask": torch.ones(b, t, n, a, dtype=torch.bool),
-            },
-            [b, t, n],
-        )
-
-    is_init = torch.zeros(b, t, 1, dtype=torch.bool)
-    is_init[:, 0] = True
-    done = torch.zeros(b, t, 1, dtype=torch.bool)
-    return TensorDict(
-        {
-            "agents": agents().update({"action": torch.randint(a, (b, t, n))}),
-            "state": torch.randn(b, t, S, dtype=dtype),
-            "is_init": is_init,
-            "next": TensorDict(
-                {
-                    "agents": agents(),
-                    "state": torch.randn(b, t, S, dtype=dtype),
-                    "reward": torch.randn(b, t, 1, dtype=dtype),
-                    "done": done,
-                    "terminated": done.clone(),
-                    "truncated": done.clone(),
-                },
-                [b, t],
-            ),
-        },
-        [b, t],
-    )
+def _batch(b=2, t=3, dtype=torch.float64):
+    """A fake [B, T] replay batch as DCGLoss reads it."""
+    return fake_dcg_batch(b, t, n_agents=N, n_actions=A, observation_size=F, state_size=S, dtype=dtype)
 
 
 def _loss(gamma=0.0, hidden_size=3, state_size=None, n=N, a=A, f=F):

@@ -2,45 +2,18 @@
 
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
 from c3f.envs.matrix_games import CLIMBING_PAYOFF, MatrixGameEnv
 from c3f.modules import CoordinationGraph, DCGValueNetwork, joint_q, max_plus
 from c3f.objectives import DCGLoss, dcg_loss
+from c3f.testing import fake_dcg_batch
 
 N, A, F, S = 3, 4, 5, 6
 
 
-def _batch(b=4, t=6, n=N, a=A, f=F, generator=None):
-    def agents():
-        return TensorDict(
-            {"observation": torch.randn(b, t, n, f), "action_mask": torch.ones(b, t, n, a, dtype=torch.bool)},
-            [b, t, n],
-        )
-
-    is_init = torch.zeros(b, t, 1, dtype=torch.bool)
-    is_init[:, 0] = True
-    done = torch.zeros(b, t, 1, dtype=torch.bool)
-    return TensorDict(
-        {
-            "agents": agents().update({"action": torch.randint(a, (b, t, n))}),
-            "state": torch.randn(b, t, S),
-            "is_init": is_init,
-            "next": TensorDict(
-                {
-                    "agents": agents(),
-                    "state": torch.randn(b, t, S),
-                    "reward": torch.randn(b, t, 1),
-                    "done": done,
-                    "terminated": done.clone(),
-                    "truncated": done.clone(),
-                },
-                [b, t],
-            ),
-        },
-        [b, t],
-    )
+def _batch(b=4, t=6):
+    return fake_dcg_batch(b, t, n_agents=N, n_actions=A, observation_size=F, state_size=S)
 
 
 def _net(graph=None, **kwargs):
