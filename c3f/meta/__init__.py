@@ -2,7 +2,8 @@
 
 :mod:`c3f.meta.maml` holds pure functions over TensorDict parameters (eqs. 4-5 of the paper, with
 separate outer rates for the utility and payoff modules); the meta-training / meta-testing
-orchestration builds on them.
+orchestration builds on them. :mod:`c3f.meta.training` runs one DCG training run per sub-task
+(:class:`SubTaskTrainer`, with resumable checkpoints) for a method such as :class:`DCGMethod`.
 """
 
 from c3f.meta.maml import (
@@ -16,9 +17,16 @@ from c3f.meta.maml import (
     parameter_group_map,
     reptile_update,
 )
+from c3f.meta.training import Components, DCGConfig, DCGMethod, RunResult, SubTaskTrainer, episode_seed
 
 __all__ = [
     "GROUPS",
+    "Components",
+    "DCGConfig",
+    "DCGMethod",
+    "RunResult",
+    "SubTaskTrainer",
+    "episode_seed",
     "MetaMode",
     "MetaRates",
     "MetaTask",

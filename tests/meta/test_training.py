@@ -1,0 +1,297 @@
+"""One DCG training run per sub-task: determinism, init params, loss calls, checkpoints, resume."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from c3f.envs import make_task
+from c3f.meta import DCGConfig, DCGMethod, RunResult, SubTaskTrainer, episode_seed
+
+TINY = {
+    "hidden_size": 8,
+    "batch_episodes": 2,
+    "buffer_episodes": 6,
+    "target_update_episodes": 3,
+    "eps_anneal_steps": 50,
+}
+
+
+def _nav(max_steps=6, name="I"):
+    task = make_task("navigation", name)
+    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=max_steps))
+
+
+def _method(**changes):
+    return DCGMethod(DCGConfig(**{**TINY, **changes}))
+
+
+def _equal(a: TensorDict, b: TensorDict) -> bool:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    return all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
+
+
+class _Recording(DCGMethod):
+    """A DCGMethod that keeps its components and counts the loss's forward calls."""
+
+    def build(self, env):
+        parts = super().build(env)
+        self.parts, self.loss_calls = parts, 0
+
+        def count(*_):
+            self.loss_calls += 1
+
+        parts.loss.register_forward_hook(count)
+        return parts
+
+
+# -- config and method ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("hidden_size", 0),
+        ("hidden_size", 2.5),
+        ("rank", 0),
+        ("lr", -1e-3),
+        ("lr", float("nan")),
+        ("grad_clip", 0.0),
+        ("gamma", 1.5),
+        ("batch_episodes", 0),
+        ("buffer_episodes", 1),  # < batch_episodes
+        ("target_update_episodes", 0),
+        ("eps_start", -0.1),
+        ("eps_end", 2.0),
+        ("eps_anneal_steps", 0),
+        ("graph", "ring"),
+        ("last_action", 1),
+        ("use_adjacency", "yes"),
+    ],
+)
+def test_bad_config_raises(field, value):
+    with pytest.raises(ValueError, match=field):
+        DCGConfig(**{**TINY, field: value})
+
+
+def test_reference_defaults():
+    cfg = DCGConfig()
+    assert (cfg.hidden_size, cfg.lr, cfg.optim_alpha, cfg.optim_eps, cfg.grad_clip, cfg.gamma) == (
+        64,
+        5e-4,
+        0.99,
+        1e-5,
+        10.0,
+        0.99,
+    )
+    assert (cfg.batch_episodes, cfg.buffer_episodes, cfg.target_update_episodes) == (32, 500, 200)
+    assert (cfg.eps_start, cfg.eps_end, cfg.eps_anneal_steps, cfg.graph) == (1.0, 0.05, 50_000, "full")
+
+
+def test_bad_trainer_arguments_raise():
+    task = make_task("matrix", "climbing")
+    for kwargs, name in [
+        ({"episodes": -1, "seed": 0}, "episodes"),
+        ({"episodes": 1, "seed": -1}, "seed"),
+        ({"episodes": 1, "seed": 0, "checkpoint_every": 0}, "checkpoint_every"),
+        ({"episodes": 1, "seed": 0, "episode_limit": 0}, "episode_limit"),
+        ({"episodes": 1, "seed": 0, "init_params": 3}, "init_params"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            SubTaskTrainer(task, _method(), **kwargs)
+    with pytest.raises(ValueError, match="config"):
+        DCGMethod({"hidden_size": 8})
+
+
+def test_build_sizes_from_specs():
+    env = _nav().make_env()
+    parts = _method(rank=2).build(env)
+    net = parts.value_network
+    assert net.graph.n_agents == env.n_agents and net.n_actions == env.n_actions
+    assert parts.actor.value_network is net and parts.actor.egreedy is not None
+    assert isinstance(parts.optimizer, torch.optim.RMSprop)
+    group = parts.optimizer.param_groups[0]
+    assert (group["lr"], group["alpha"], group["eps"]) == (TINY.get("lr", 5e-4), 0.99, 1e-5)
+
+
+# -- the run ----------------------------------------------------------------------------------------
+def test_run_result_and_buffer_layout():
+    method = _Recording(DCGConfig(**TINY))
+    result = SubTaskTrainer(_nav(6), method, episodes=4, seed=0, episode_limit=8).run()
+    assert isinstance(result, RunResult)
+    assert len(result.episode_returns) == len(result.episode_metrics) == 4
+    assert [m["length"] for m in result.episode_metrics] == [6.0] * 4
+    # epsilon anneals by the episode's env steps: 1 - 0.95 * 6k / 50
+    assert [round(m["epsilon"], 4) for m in result.episode_metrics] == [1.0, 0.886, 0.772, 0.658]
+    # padded to the episode limit (8): one [T] item per episode, the mask marks the 6 real steps
+    batch = result.replay_buffer.sample()
+    assert batch.batch_size == (2, 8)
+    assert batch["collector", "mask"].sum(-1).tolist() == [6, 6]
+    assert batch["is_init"][:, 0].all() and not batch["is_init"][:, 1:6].any()
+    # the actor acts with the trained parameters (shared with the loss)
+    trained = TensorDict.from_module(method.parts.value_network).data
+    assert _equal(trained, result.params)
+
+
+def test_same_seed_identical_params_different_seed_different():
+    method = _method()
+    a = SubTaskTrainer(_nav(), method, episodes=5, seed=3).run()
+    b = SubTaskTrainer(_nav(), method, episodes=5, seed=3).run()
+    c = SubTaskTrainer(_nav(), method, episodes=5, seed=4).run()
+    assert _equal(a.params, b.params) and a.episode_returns == b.episode_returns
+    assert not _equal(a.params, c.params)
+    assert a.episode_returns != c.episode_returns
+
+
+def test_run_leaves_the_global_rng_alone():
+    state = torch.random.get_rng_state()
+    SubTaskTrainer(make_task("matrix", "climbing"), _method(), episodes=3, seed=0).run()
+    assert torch.equal(torch.random.get_rng_state(), state)
+
+
+def test_loss_called_once_per_episode_after_warm_up():
+    method = _Recording(DCGConfig(**{**TINY, "batch_episodes": 3, "buffer_episodes": 4}))
+    result = SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=7, seed=0).run()
+    assert method.loss_calls == 7 - 3 + 1
+    losses = [m["loss"] for m in result.episode_metrics]
+    assert all(x != x for x in losses[:2]) and all(x == x for x in losses[2:])  # NaN before learning
+    assert len(result.replay_buffer) == 4  # FIFO at capacity
+
+
+def test_hard_target_copy_every_target_update_episodes():
+    method = _Recording(DCGConfig(**{**TINY, "target_update_episodes": 2}))
+    SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=4, seed=0).run()
+    loss = method.parts.loss
+    assert _equal(loss.value_network_params.data, loss.target_value_network_params.data)  # copied at 4
+    method = _Recording(DCGConfig(**{**TINY, "target_update_episodes": 2}))
+    SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=5, seed=0).run()
+    loss = method.parts.loss
+    assert not _equal(loss.value_network_params.data, loss.target_value_network_params.data)  # step 5
+
+
+def test_init_params_are_used():
+    task = make_task("matrix", "climbing")
+    donor = SubTaskTrainer(task, _method(), episodes=4, seed=7).run().params
+    # no learning (batch never fills): the result is exactly the loaded parameters
+    method = _Recording(DCGConfig(**{**TINY, "batch_episodes": 5}))
+    loaded = SubTaskTrainer(task, method, episodes=2, seed=0, init_params=donor).run()
+    assert _equal(loaded.params, donor)
+    assert _equal(method.parts.loss.target_value_network_params.data, donor)
+    fresh = SubTaskTrainer(task, _method(batch_episodes=5), episodes=2, seed=0).run()
+    assert not _equal(fresh.params, donor)
+    # a plain nested dict works as well
+    again = SubTaskTrainer(
+        task, _method(batch_episodes=5), episodes=0, seed=0, init_params=donor.to_dict()
+    ).run()
+    assert _equal(again.params, donor)
+
+
+def test_episode_limit_truncates_longer_episodes():
+    result = SubTaskTrainer(_nav(10), _method(), episodes=3, seed=0, episode_limit=4).run()
+    assert [m["length"] for m in result.episode_metrics] == [4.0] * 3
+    batch = result.replay_buffer.sample()
+    assert batch.batch_size == (2, 4) and batch["next", "truncated"][:, -1].all()
+    assert not batch["next", "terminated"].any()
+
+
+def test_env_seed_depends_on_seed_and_episode():
+    seeds = {episode_seed(s, e) for s in range(5) for e in range(5)}
+    assert len(seeds) == 25
+
+
+def test_dynamic_graph_runs():
+    result = SubTaskTrainer(_nav(), _method(use_adjacency=True, graph="cycle"), episodes=3, seed=0).run()
+    assert (
+        len(result.episode_returns) == 3
+        and result.episode_metrics[-1]["loss"] == result.episode_metrics[-1]["loss"]
+    )
+
+
+# -- checkpoints ------------------------------------------------------------------------------------
+def test_checkpoint_is_atomic_and_loads_weights_only(tmp_path):
+    path = tmp_path / "run.pt"
+    method = _method()
+    result = SubTaskTrainer(
+        _nav(), method, episodes=5, seed=0, checkpoint_path=path, checkpoint_every=2
+    ).run()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.pt"]  # no .tmp left behind
+    state = torch.load(path, weights_only=True)
+    assert state["episode"] == 5 and state["episode_returns"] == result.episode_returns
+    assert {"params", "target_params", "optimizer", "epsilon", "replay_buffer", "rng_state"} <= set(state)
+    assert _equal(TensorDict(state["params"]), result.params)
+    # a finished run resumes to the same result without training further
+    method = _Recording(DCGConfig(**TINY))
+    again = SubTaskTrainer(_nav(), method, episodes=5, seed=0, checkpoint_path=path).run()
+    assert method.loss_calls == 0
+    assert _equal(again.params, result.params) and again.episode_returns == result.episode_returns
+    assert len(again.replay_buffer) == len(result.replay_buffer)
+    # a checkpoint of another seed is refused
+    with pytest.raises(ValueError, match="seed"):
+        SubTaskTrainer(_nav(), _method(), episodes=5, seed=1, checkpoint_path=path).run()
+
+
+def test_resume_in_process_matches_uninterrupted(tmp_path):
+    path = tmp_path / "run.pt"
+    full = SubTaskTrainer(_nav(), _method(), episodes=9, seed=2).run()
+    # stop after 4 episodes (checkpoint at 4), then continue to 9 from the checkpoint
+    SubTaskTrainer(_nav(), _method(), episodes=4, seed=2, checkpoint_path=path, checkpoint_every=4).run()
+    resumed = SubTaskTrainer(
+        _nav(), _method(), episodes=9, seed=2, checkpoint_path=path, checkpoint_every=4
+    ).run()
+    assert _equal(full.params, resumed.params)
+    assert full.episode_returns == resumed.episode_returns
+
+
+_SCRIPT = textwrap.dedent(
+    """
+    import dataclasses, sys, warnings
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    import torch
+    torch.set_num_threads(1)
+    from c3f.envs import make_task
+    from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer
+    path, out, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    task = make_task("navigation", "I")
+    task = dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
+    method = DCGMethod(DCGConfig(**{tiny!r}))
+    result = SubTaskTrainer(task, method, episodes=episodes, seed=5, checkpoint_path=path, checkpoint_every=3).run()
+    torch.save({{"params": result.params.to_dict(), "returns": result.episode_returns}}, out)
+    """
+).format(tiny=TINY)
+
+
+def _python(script: Path, *args) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "RL_WARNINGS": "0"}
+    return subprocess.Popen(
+        [sys.executable, str(script), *map(str, args)], env=env, stdout=subprocess.DEVNULL
+    )
+
+
+def test_killed_subprocess_resumes_bit_identical(tmp_path):
+    episodes = 40
+    script = tmp_path / "train.py"
+    script.write_text(_SCRIPT)
+    ckpt, out = tmp_path / "run.pt", tmp_path / "out.pt"
+    proc = _python(script, ckpt, out, episodes)
+    deadline = time.monotonic() + 120
+    while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    time.sleep(0.2)  # land inside a later checkpoint interval
+    proc.kill()  # SIGKILL, mid-run
+    assert proc.wait() == -9, "the run finished before it could be killed"
+    killed_at = torch.load(ckpt, weights_only=True)["episode"]
+    assert 0 < killed_at < episodes
+    assert not out.exists()
+
+    resumed = _python(script, ckpt, out, episodes)
+    assert resumed.wait(timeout=300) == 0
+    result = torch.load(out, weights_only=True)
+
+    full = SubTaskTrainer(_nav(), _method(), episodes=episodes, seed=5).run()
+    assert _equal(TensorDict(result["params"]), full.params)
+    assert result["returns"] == full.episode_returns
