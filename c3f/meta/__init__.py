@@ -4,8 +4,11 @@
 separate outer rates for the utility and payoff modules); the meta-training / meta-testing
 orchestration builds on them. :mod:`c3f.meta.training` runs one DCG training run per sub-task
 (:class:`SubTaskTrainer`, with resumable checkpoints) for a method such as :class:`DCGMethod`.
+:mod:`c3f.meta.learner`'s :class:`MetaLearner` runs meta-training, the meta-update and
+meta-testing (and the sequential-transfer baseline) over a task sequence.
 """
 
+from c3f.meta.learner import MetaLearner, MetaResult
 from c3f.meta.maml import (
     GROUPS,
     MetaMode,
@@ -17,7 +20,15 @@ from c3f.meta.maml import (
     parameter_group_map,
     reptile_update,
 )
-from c3f.meta.training import Components, DCGConfig, DCGMethod, RunResult, SubTaskTrainer, episode_seed
+from c3f.meta.training import (
+    Components,
+    DCGConfig,
+    DCGMethod,
+    RunResult,
+    SubTaskTrainer,
+    derive_seed,
+    episode_seed,
+)
 
 __all__ = [
     "GROUPS",
@@ -27,7 +38,10 @@ __all__ = [
     "RunResult",
     "SubTaskTrainer",
     "episode_seed",
+    "MetaLearner",
     "MetaMode",
+    "MetaResult",
+    "derive_seed",
     "MetaRates",
     "MetaTask",
     "maml_meta_gradient",

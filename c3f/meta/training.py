@@ -263,6 +263,17 @@ class _SubsetSampler(RandomSampler):
         return torch.randperm(n)[:batch_size], {}
 
 
+def derive_seed(seed: int, *path: int) -> int:
+    """A seed for a part (phase, task, episode, ...) of a run seeded ``seed``; distinct for distinct
+    paths (``SeedSequence`` mixing, unlike ``seed + i``, which collides across runs).
+
+    Examples:
+        >>> derive_seed(0, 0, 1) != derive_seed(0, 1, 0)
+        True
+    """
+    return int(np.random.SeedSequence([int(seed), *map(int, path)]).generate_state(1, dtype=np.uint32)[0])
+
+
 def episode_seed(seed: int, episode: int) -> int:
     """The env seed of ``episode`` of a run seeded ``seed`` (distinct across seeds and episodes).
 
@@ -270,7 +281,7 @@ def episode_seed(seed: int, episode: int) -> int:
         >>> episode_seed(0, 1) != episode_seed(1, 0)
         True
     """
-    return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(1, dtype=np.uint32)[0])
+    return derive_seed(seed, episode)
 
 
 def _episode_limit(env: EnvBase, task: Any) -> int | None:

@@ -1,0 +1,404 @@
+"""The C3F meta-learner: meta-training, meta-update and meta-testing (paper Section III, Fig. 2).
+
+:class:`MetaLearner` orchestrates the phases over a :class:`~c3f.envs.TaskSequence`:
+
+1. :meth:`MetaLearner.meta_train`: one independent :class:`~c3f.meta.SubTaskTrainer` per
+   meta-training sub-task, one after another (seed derived from ``(seed, task index)``).
+2. :meth:`MetaLearner.meta_update`: integrates the sub-task policies into the meta policy
+   ``theta_m`` with :func:`~c3f.meta.meta_step` (MAML, first-order MAML, Reptile; ``multitask`` is
+   the ablation without a meta-update, see :class:`MetaLearner`).
+3. :meth:`MetaLearner.meta_test`: fine-tunes ``theta_m`` on the meta-testing sub-task, recording the
+   per-episode training returns and a periodic greedy evaluation.
+
+:meth:`MetaLearner.sequential_transfer` is the paper's baseline protocol (DCG-transfer) with the
+same budgets; :meth:`MetaLearner.run` runs 1-3 and returns a :class:`MetaResult`.
+
+Examples:
+    >>> from c3f.envs import task_sequence
+    >>> from c3f.meta import DCGConfig, DCGMethod, MetaRates
+    >>> method = DCGMethod(DCGConfig(hidden_size=8, batch_episodes=2, buffer_episodes=8))
+    >>> learner = MetaLearner(task_sequence("matrix", "climbing"), method, mode="reptile",
+    ...                       rates=MetaRates(alpha=0.1, beta_utility=1.0), meta_train_episodes=3,
+    ...                       meta_test_episodes=2, eval_every=1, eval_episodes=1, seed=0)
+    >>> result = learner.run()
+    >>> len(result.train_results), result.meta_test["eval_at"]
+    (1, [0, 1, 2])
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import StepCounter
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
+from c3f.meta.training import (
+    DCGMethod,
+    RunResult,
+    SubTaskTrainer,
+    _env_sizes,
+    _episode_limit,
+    _is_int,
+    derive_seed,
+    episode_seed,
+)
+
+__all__ = ["MetaLearner", "MetaResult"]
+
+# Phase ids for the derived seeds: distinct streams for every phase and task.
+_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER = range(5)
+
+
+def _positive(name: str, value: Any) -> int:
+    if not (_is_int(value) and value >= 1):
+        raise ValueError(f"{name}={value!r}; expected an int >= 1")
+    return int(value)
+
+
+def _optional_positive(name: str, value: Any) -> int | None:
+    return None if value is None else _positive(name, value)
+
+
+def _make_env(task: Any):
+    """The env of a :class:`~c3f.envs.Task` or of a plain env factory."""
+    return getattr(task, "make_env", task)()
+
+
+@contextlib.contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    """Runs the block from ``torch.manual_seed(seed)`` and restores the caller's global RNG."""
+    state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        yield
+    finally:
+        torch.random.set_rng_state(state)
+
+
+def _mean_params(params: Sequence[TensorDictBase]) -> TensorDict:
+    keys = list(params[0].keys(True, True))
+    return TensorDict(
+        {k: torch.stack([p.get(k).detach() for p in params]).mean(0) for k in keys}, batch_size=[]
+    )
+
+
+@dataclass
+class MetaResult:
+    """The outcome of :meth:`MetaLearner.run`.
+
+    Attributes:
+        meta_params: the meta policy ``theta_m`` after the meta-update.
+        train_results: the :class:`~c3f.meta.RunResult` of every meta-training sub-task.
+        meta_test: what :meth:`MetaLearner.meta_test` returned.
+    """
+
+    meta_params: TensorDict
+    train_results: list[RunResult]
+    meta_test: dict[str, Any]
+
+
+class MetaLearner:
+    """Meta-training, meta-update and meta-testing of a method (DCG) over a task sequence.
+
+    **Initial meta policy.** The paper integrates the trained sub-task policies into the meta
+    policy but an initial ``theta_m`` for eqs. (4)-(5) must be chosen: here it is the element-wise
+    mean of the sub-task parameters ``theta_i`` (all sub-tasks of a sequence share the network
+    shape). MAML / first-order MAML then take ``meta_updates`` steps of eq. (5) from it; Reptile
+    takes ``meta_updates`` steps of ``theta_m + beta * mean_i(theta_i - theta_m)`` (after the first
+    step from the mean, further steps change nothing: the mean is Reptile's fixed point; with one
+    task the result is that task's parameters).
+
+    **MAML batches.** Per meta-update step and sub-task, ``support_batch_episodes +
+    query_batch_episodes`` distinct episodes are drawn from that sub-task's replay buffer (torch
+    global RNG, seeded from ``(seed, meta-update)``) and split into a support and a query batch
+    (disjoint). The losses are a :class:`~c3f.objectives.DCGLoss` built by ``method.build`` on the
+    first meta-training task's env; each loss bootstraps from the parameters it is evaluated at
+    (``target_params=None``: the sub-tasks' target networks are not kept by the runs).
+
+    **multitask (ablation).** Here: *parameter averaging without meta-update* --
+    ``theta_m`` is the mean of the independently trained sub-task parameters and
+    :func:`~c3f.meta.meta_step` leaves it unchanged. This is NOT joint training of one network on
+    all sub-tasks' data (the paper's ablation); that variant is not implemented.
+
+    **Meta-testing** fine-tunes ``theta_m`` with a :class:`~c3f.meta.SubTaskTrainer` on the test
+    task in chunks of ``eval_every`` episodes (resuming from the same checkpoint, which gives the
+    same parameters as one uninterrupted run) and evaluates the greedy policy
+    (``ExplorationType.DETERMINISTIC``) for ``eval_episodes`` episodes on fresh envs with fixed
+    seeds before the first episode, after every chunk and at the end.
+
+    Args:
+        sequence: the task sequence (``train_tasks``, ``test_task``).
+        method: the :class:`~c3f.meta.DCGMethod`.
+
+    Keyword Args:
+        mode: ``"maml"``, ``"fomaml"``, ``"reptile"`` or ``"multitask"``.
+        rates: the :class:`~c3f.meta.MetaRates`.
+        meta_train_episodes: episodes per meta-training sub-task (paper: 200).
+        meta_test_episodes: fine-tuning episodes on the test task (paper: 150).
+        meta_updates: meta-update steps (default 1).
+        support_batch_episodes, query_batch_episodes: MAML batch sizes in episodes (default: the
+            method's ``batch_episodes``).
+        inner_steps: MAML inner steps of eq. (4) (default 1).
+        eval_every: episodes between greedy evaluations of the meta-test (default 10).
+        eval_episodes: greedy episodes per evaluation (default 5).
+        seed: the run's seed (every phase derives its seed from it).
+        workdir: where checkpoints and CSV logs go (None: neither; meta-testing then chunks through
+            a temporary directory). A rerun with the same ``workdir`` resumes the sub-task runs;
+            checkpoints are keyed by phase and task index only (``checkpoints/meta_train_<i>.pt``,
+            ``meta_test.pt``, ``transfer_train_<i>.pt``, ``transfer_test.pt``), so use a fresh
+            ``workdir`` per configuration (a finished checkpoint is loaded, not retrained). CSV logs
+            go to ``logs/<phase>/`` (torchrl ``CSVLogger``).
+        checkpoint_every: episodes between checkpoints of each sub-task run.
+
+    Raises:
+        ValueError: an unknown mode, bad rates, an empty task sequence, non-positive episode counts
+            or batch sizes, or tasks whose observation / action / team sizes differ.
+    """
+
+    def __init__(
+        self,
+        sequence: Any,
+        method: DCGMethod,
+        *,
+        mode: MetaMode | str = "maml",
+        rates: MetaRates,
+        meta_train_episodes: int,
+        meta_test_episodes: int,
+        meta_updates: int = 1,
+        support_batch_episodes: int | None = None,
+        query_batch_episodes: int | None = None,
+        inner_steps: int = 1,
+        eval_every: int = 10,
+        eval_episodes: int = 5,
+        seed: int = 0,
+        workdir: str | os.PathLike | None = None,
+        checkpoint_every: int = 10,
+    ) -> None:
+        self.mode = MetaMode(mode)
+        if not isinstance(rates, MetaRates):
+            raise ValueError(f"rates={rates!r}; expected a MetaRates")
+        train_tasks = tuple(getattr(sequence, "train_tasks", ()) or ())
+        if not train_tasks:
+            raise ValueError(f"sequence.train_tasks={train_tasks!r}; expected at least one task")
+        if getattr(sequence, "test_task", None) is None:
+            raise ValueError("sequence.test_task=None; expected a task")
+        if not (hasattr(method, "build") and hasattr(method, "config")):
+            raise ValueError(f"method={method!r}; expected a DCGMethod")
+        self.sequence, self.method, self.rates = sequence, method, rates
+        self.train_tasks, self.test_task = train_tasks, sequence.test_task
+        self.meta_train_episodes = _positive("meta_train_episodes", meta_train_episodes)
+        self.meta_test_episodes = _positive("meta_test_episodes", meta_test_episodes)
+        self.meta_updates = _positive("meta_updates", meta_updates)
+        self.support_batch_episodes = _optional_positive("support_batch_episodes", support_batch_episodes)
+        self.query_batch_episodes = _optional_positive("query_batch_episodes", query_batch_episodes)
+        self.inner_steps = _positive("inner_steps", inner_steps)
+        self.eval_every = _positive("eval_every", eval_every)
+        self.eval_episodes = _positive("eval_episodes", eval_episodes)
+        if not (_is_int(seed) and seed >= 0):
+            raise ValueError(f"seed={seed!r}; expected an int >= 0")
+        self.seed = int(seed)
+        self.checkpoint_every = _positive("checkpoint_every", checkpoint_every)
+        self.workdir = None if workdir is None else Path(workdir)
+        self._check_sizes()
+        self._loggers: dict[str, Any] = {}
+
+    # -- helpers ----------------------------------------------------------------------------------
+    def _check_sizes(self) -> None:
+        sizes = {}
+        for i, task in enumerate((*self.train_tasks, self.test_task)):
+            env = _make_env(task)
+            sizes[i] = _env_sizes(env)[:3]
+            env.close()
+        first = sizes[0]
+        for i, s in sizes.items():
+            if s != first:
+                what = "the meta-testing task" if i == len(self.train_tasks) else f"train_tasks[{i}]"
+                raise ValueError(
+                    f"{what} has (observation size, actions, team size)={s}; train_tasks[0] has {first}: "
+                    "every task of a sequence needs the same network shape"
+                )
+
+    def _path(self, name: str) -> Path | None:
+        if self.workdir is None:
+            return None
+        path = self.workdir / "checkpoints" / f"{name}.pt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def _log(
+        self, phase: str, name: str, values: Sequence[float], steps: Sequence[int] | None = None
+    ) -> None:
+        if self.workdir is None:
+            return
+        if phase not in self._loggers:
+            from torchrl.record.loggers.csv import CSVLogger
+
+            self._loggers[phase] = CSVLogger(phase, log_dir=str(self.workdir / "logs"))
+        logger = self._loggers[phase]
+        for j, value in enumerate(values):
+            logger.log_scalar(name, float(value), step=j if steps is None else int(steps[j]))
+
+    def _trainer(self, task: Any, episodes: int, seed: int, path: Path | None, init=None) -> SubTaskTrainer:
+        return SubTaskTrainer(
+            task,
+            self.method,
+            episodes=episodes,
+            seed=seed,
+            checkpoint_path=path,
+            checkpoint_every=self.checkpoint_every,
+            init_params=init,
+        )
+
+    # -- phase 1 ----------------------------------------------------------------------------------
+    def meta_train(self) -> list[RunResult]:
+        """One independent DCG run of ``meta_train_episodes`` per meta-training sub-task, in turn."""
+        results = []
+        for i, task in enumerate(self.train_tasks):
+            path = self._path(f"meta_train_{i}")
+            result = self._trainer(
+                task, self.meta_train_episodes, derive_seed(self.seed, _META_TRAIN, i), path
+            ).run()
+            self._log("meta_train", f"task{i}/return", result.episode_returns)
+            results.append(result)
+        return results
+
+    # -- phase 2 ----------------------------------------------------------------------------------
+    def meta_update(self, results: Sequence[RunResult]) -> TensorDict:
+        """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps."""
+        if len(results) == 0:
+            raise ValueError("results is empty; expected the RunResult of at least one sub-task")
+        task_params = [r.params for r in results]
+        theta = _mean_params(task_params)
+        with _seeded(derive_seed(self.seed, _META_UPDATE)):
+            loss = self.method.build(_make_env(self.train_tasks[0])).loss
+        groups = parameter_group_map(loss, theta)
+        cfg = self.method.config
+        n_support = self.support_batch_episodes or cfg.batch_episodes
+        n_query = self.query_batch_episodes or cfg.batch_episodes
+        with _seeded(derive_seed(self.seed, _META_UPDATE, 1)):
+            for _ in range(self.meta_updates):
+                tasks = None
+                if self.mode.uses_meta_gradient:
+                    tasks = [self._support_query(r, i, n_support, n_query) for i, r in enumerate(results)]
+                theta = meta_step(
+                    self.mode,
+                    theta,
+                    self.rates,
+                    groups,
+                    loss=loss,
+                    tasks=tasks,
+                    task_params=task_params,
+                    inner_steps=self.inner_steps,
+                )
+        return theta
+
+    @staticmethod
+    def _support_query(result: RunResult, i: int, n_support: int, n_query: int) -> MetaTask:
+        buffer = result.replay_buffer
+        if n_support + n_query > len(buffer):
+            raise ValueError(
+                f"support_batch_episodes + query_batch_episodes={n_support + n_query}; sub-task {i}'s "
+                f"replay buffer holds {len(buffer)} episodes"
+            )
+        # Distinct episodes, [S + Q, T], drawn as the buffer's sampler draws (torch global RNG).
+        batch = buffer[torch.randperm(len(buffer))[: n_support + n_query]]
+        return MetaTask(batch[:n_support], batch[n_support:])
+
+    # -- phase 3 ----------------------------------------------------------------------------------
+    def evaluate(self, params: TensorDictBase, task: Any | None = None) -> list[float]:
+        """Greedy returns of ``params`` on ``eval_episodes`` fresh envs of ``task`` (default: the test task).
+
+        The env of episode ``j`` is seeded ``episode_seed(derive_seed(seed, EVAL), j)``: every call
+        sees the same episodes. The caller's torch global RNG is left unchanged.
+        """
+        task = self.test_task if task is None else task
+        returns = []
+        with _seeded(derive_seed(self.seed, _EVAL)):
+            env = _make_env(task)
+            limit = _episode_limit(env, task)
+            parts = self.method.build(env)
+            parts.loss.value_network_params.data.update_(params.detach())
+            n_agents = _env_sizes(env)[2]
+            env = env.append_transform(parts.actor.env_transforms(n_agents)).append_transform(
+                StepCounter(max_steps=limit)
+            )
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                for j in range(self.eval_episodes):
+                    env.set_seed(episode_seed(derive_seed(self.seed, _EVAL), j), static_seed=True)
+                    rollout = env.rollout(limit, parts.actor, break_when_any_done=True)
+                    returns.append(float(rollout["next", "reward"].sum()))
+            env.close()
+        return returns
+
+    def _fine_tune(self, init: TensorDictBase, name: str) -> dict[str, Any]:
+        seed = derive_seed(self.seed, _TEST)  # the same for C3F and the transfer baseline
+        stops = list(range(self.eval_every, self.meta_test_episodes, self.eval_every))
+        stops.append(self.meta_test_episodes)
+        eval_at, eval_returns = [0], [self.evaluate(init)]
+        with contextlib.ExitStack() as stack:
+            path = self._path(name)
+            if path is None:
+                path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
+            for stop in stops:
+                result = self._trainer(self.test_task, stop, seed, path, init=init).run()
+                eval_at.append(stop)
+                eval_returns.append(self.evaluate(result.params))
+        self._log(name, "return", result.episode_returns)
+        self._log(name, "eval_return", [float(np.mean(r)) for r in eval_returns], eval_at)
+        return {
+            "params": result.params,
+            "episode_returns": result.episode_returns,
+            "episode_metrics": result.episode_metrics,
+            "eval_at": eval_at,
+            "eval_returns": [float(np.mean(r)) for r in eval_returns],
+            "eval_returns_all": eval_returns,
+        }
+
+    def meta_test(self, meta_params: TensorDictBase) -> dict[str, Any]:
+        """Fine-tunes ``meta_params`` on the test task for ``meta_test_episodes``.
+
+        Returns:
+            ``{"params", "episode_returns", "episode_metrics", "eval_at", "eval_returns",
+            "eval_returns_all"}``: the final parameters, the per-episode training returns and
+            metrics, the episode counts at which the greedy policy was evaluated (0 = ``meta_params``
+            before fine-tuning), the mean greedy return there and every greedy return.
+        """
+        return self._fine_tune(meta_params, "meta_test")
+
+    # -- baseline and the whole protocol ----------------------------------------------------------
+    def sequential_transfer(self) -> dict[str, Any]:
+        """The baseline: the method trained on the meta-training tasks in turn (each run's final
+        parameters initialise the next), then fine-tuned on the test task like :meth:`meta_test`.
+
+        Returns:
+            ``{"train_results": [RunResult, ...], "test": <meta_test-like dict>}``.
+        """
+        results, init = [], None
+        for i, task in enumerate(self.train_tasks):
+            result = self._trainer(
+                task,
+                self.meta_train_episodes,
+                derive_seed(self.seed, _TRANSFER, i),
+                self._path(f"transfer_train_{i}"),
+                init=init,
+            ).run()
+            self._log("transfer_train", f"task{i}/return", result.episode_returns)
+            results.append(result)
+            init = result.params
+        return {"train_results": results, "test": self._fine_tune(init, "transfer_test")}
+
+    def run(self) -> MetaResult:
+        """Meta-training, meta-update and meta-testing."""
+        results = self.meta_train()
+        meta_params = self.meta_update(results)
+        return MetaResult(meta_params, results, self.meta_test(meta_params))

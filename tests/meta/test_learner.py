@@ -1,0 +1,237 @@
+"""The meta-learner: phases, determinism, meta-update modes, meta-test init, chunking, baseline, validation."""
+
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from c3f.envs import TaskSequence, make_task, task_sequence
+from c3f.meta import (
+    DCGConfig,
+    DCGMethod,
+    MetaLearner,
+    MetaRates,
+    SubTaskTrainer,
+    derive_seed,
+    parameter_group_map,
+)
+
+TINY = {
+    "hidden_size": 8,
+    "batch_episodes": 2,
+    "buffer_episodes": 8,
+    "target_update_episodes": 3,
+    "eps_anneal_steps": 20,
+}
+
+
+def _method(**changes):
+    return DCGMethod(DCGConfig(**{**TINY, **changes}))
+
+
+def _nav(name, max_steps=4):
+    task = make_task("navigation", name)
+    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=max_steps))
+
+
+def _matrix2():
+    """A two-task matrix sequence (climbing twice; the runs differ by their derived seeds)."""
+    seq = task_sequence("matrix", "climbing")
+    return TaskSequence(seq.family, seq.key, seq.train_tasks * 2, seq.test_task)
+
+
+def _learner(sequence=None, **changes):
+    kwargs = {
+        "mode": "fomaml",
+        "rates": MetaRates(alpha=0.1, beta_utility=0.05),
+        "meta_train_episodes": 6,
+        "meta_test_episodes": 4,
+        "eval_every": 2,
+        "eval_episodes": 2,
+        "seed": 3,
+    }
+    kwargs.update(changes)
+    method = kwargs.pop("method", _method())
+    return MetaLearner(sequence or task_sequence("matrix", "climbing"), method, **kwargs)
+
+
+def _equal(a: TensorDict, b: TensorDict) -> bool:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    return all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
+
+
+def _groups(learner, params):
+    loss = learner.method.build(learner.train_tasks[0].make_env()).loss
+    return parameter_group_map(loss, params)
+
+
+# -- determinism and the phases -------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["maml", "fomaml", "reptile", "multitask"])
+def test_same_seed_same_meta_params_and_meta_test(mode):
+    a = _learner(_matrix2(), mode=mode).run()
+    b = _learner(_matrix2(), mode=mode).run()
+    assert _equal(a.meta_params, b.meta_params)
+    assert a.meta_test["episode_returns"] == b.meta_test["episode_returns"]
+    assert a.meta_test["eval_returns_all"] == b.meta_test["eval_returns_all"]
+    assert _equal(a.meta_test["params"], b.meta_test["params"])
+    assert len(a.train_results) == 2 and len(a.meta_test["episode_returns"]) == 4
+    assert a.meta_test["eval_at"] == [0, 2, 4]
+
+
+def test_sub_task_runs_are_independent_and_seeded_by_index():
+    learner = _learner(_matrix2())
+    results = learner.meta_train()
+    for i, result in enumerate(results):
+        alone = SubTaskTrainer(
+            learner.train_tasks[i], learner.method, episodes=6, seed=derive_seed(3, 0, i)
+        ).run()
+        assert _equal(result.params, alone.params)
+    assert not _equal(results[0].params, results[1].params)
+
+
+def test_maml_moves_away_from_the_mean_and_seed_matters():
+    learner = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta_utility=0.5))
+    results = learner.meta_train()
+    meta = learner.meta_update(results)
+    averaged = _learner(_matrix2(), mode="multitask").meta_update(results)
+    assert not _equal(meta, averaged)
+    for key in averaged.keys(True, True):
+        expected = torch.stack([r.params[key] for r in results]).mean(0)
+        assert torch.equal(averaged[key], expected)
+
+
+def test_reptile_beta_one_one_task_gives_the_task_params():
+    learner = _learner(mode="reptile", rates=MetaRates(alpha=0.0, beta_utility=1.0, beta_payoff=1.0))
+    results = learner.meta_train()
+    assert _equal(learner.meta_update(results), results[0].params)
+
+
+def test_beta_payoff_zero_keeps_the_payoff_params_of_the_initial_meta_policy():
+    rates = MetaRates(alpha=0.1, beta_utility=0.5, beta_payoff=0.0)
+    learner = _learner(_matrix2(), mode="maml", rates=rates, meta_updates=2)
+    results = learner.meta_train()
+    meta = learner.meta_update(results)
+    start = _learner(_matrix2(), mode="multitask").meta_update(results)  # the mean: theta_m's start
+    groups = _groups(learner, meta)
+    payoff = [k for k, g in groups.items() if g == "payoff"]
+    utility = [k for k, g in groups.items() if g == "utility"]
+    assert payoff and all(torch.equal(meta[k], start[k]) for k in payoff)
+    assert any(not torch.equal(meta[k], start[k]) for k in utility)
+
+
+def test_maml_batches_larger_than_the_buffer_are_refused():
+    learner = _learner(mode="maml", support_batch_episodes=4, query_batch_episodes=4, meta_train_episodes=3)
+    results = learner.meta_train()
+    with pytest.raises(ValueError, match="support_batch_episodes \\+ query_batch_episodes=8"):
+        learner.meta_update(results)
+
+
+# -- meta-testing -----------------------------------------------------------------------------------
+def test_meta_test_loads_the_meta_params():
+    learner = _learner(meta_test_episodes=1, eval_every=1)  # 1 episode < batch_episodes: no learning
+    meta = learner.meta_update(learner.meta_train())
+    out = learner.meta_test(meta)
+    assert _equal(out["params"], meta)
+    assert out["eval_returns_all"][0] == out["eval_returns_all"][1] == learner.evaluate(meta)
+
+
+@pytest.mark.parametrize("use_workdir", [True, False])
+def test_chunked_fine_tune_equals_one_uninterrupted_run(tmp_path, use_workdir):
+    learner = _learner(meta_test_episodes=7, eval_every=2, workdir=tmp_path if use_workdir else None)
+    meta = learner.meta_update(learner.meta_train())
+    out = learner.meta_test(meta)
+    assert out["eval_at"] == [0, 2, 4, 6, 7]
+    whole = SubTaskTrainer(
+        learner.test_task, learner.method, episodes=7, seed=derive_seed(3, 2), init_params=meta
+    ).run()
+    assert _equal(out["params"], whole.params)
+    assert out["episode_returns"] == whole.episode_returns
+
+
+def test_evaluation_is_greedy_repeatable_and_leaves_the_rng_alone():
+    learner = _learner(eval_episodes=3)
+    params = learner.meta_train()[0].params
+    state = torch.random.get_rng_state()
+    first = learner.evaluate(params)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert first == learner.evaluate(params) and len(first) == 3
+
+
+def test_navigation_sequence_runs_and_logs_csv(tmp_path):
+    seq = TaskSequence("navigation", 1, (_nav("I"), _nav("II")), _nav("IV"))
+    learner = _learner(
+        seq,
+        meta_train_episodes=3,
+        meta_test_episodes=2,
+        eval_every=1,
+        eval_episodes=1,
+        workdir=tmp_path,
+        method=_method(buffer_episodes=4, batch_episodes=1),
+    )
+    result = learner.run()
+    assert len(result.meta_test["episode_returns"]) == 2
+    logs = list((tmp_path / "logs").rglob("*.csv"))
+    assert any("meta_test" in str(p) for p in logs) and any("meta_train" in str(p) for p in logs)
+    assert (tmp_path / "checkpoints" / "meta_train_1.pt").exists()
+
+
+def test_rerun_with_workdir_resumes_to_the_same_result(tmp_path):
+    first = _learner(workdir=tmp_path).run()
+    again = _learner(workdir=tmp_path).run()  # every phase loads its finished checkpoint
+    assert _equal(first.meta_params, again.meta_params)
+    assert first.meta_test["episode_returns"] == again.meta_test["episode_returns"]
+
+
+# -- the baseline -----------------------------------------------------------------------------------
+def test_sequential_transfer_chains_the_runs():
+    learner = _learner(_matrix2())
+    out = learner.sequential_transfer()
+    first, second = out["train_results"]
+    chained = SubTaskTrainer(
+        learner.train_tasks[1],
+        learner.method,
+        episodes=6,
+        seed=derive_seed(3, 4, 1),
+        init_params=first.params,
+    ).run()
+    assert _equal(second.params, chained.params)
+    tuned = SubTaskTrainer(
+        learner.test_task, learner.method, episodes=4, seed=derive_seed(3, 2), init_params=second.params
+    ).run()
+    assert _equal(out["test"]["params"], tuned.params)
+    assert out["test"]["eval_at"] == [0, 2, 4]
+
+
+# -- validation -------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"mode": "sgd"}, "mode='sgd'"),
+        ({"meta_train_episodes": 0}, "meta_train_episodes=0"),
+        ({"meta_test_episodes": -1}, "meta_test_episodes=-1"),
+        ({"meta_updates": 0}, "meta_updates=0"),
+        ({"eval_every": 0}, "eval_every=0"),
+        ({"eval_episodes": 1.5}, "eval_episodes=1.5"),
+        ({"support_batch_episodes": 0}, "support_batch_episodes=0"),
+        ({"seed": -2}, "seed=-2"),
+        ({"rates": 0.1}, "rates=0.1"),
+    ],
+)
+def test_bad_arguments(changes, match):
+    with pytest.raises(ValueError, match=match):
+        _learner(**changes)
+
+
+def test_negative_rates_are_refused():
+    with pytest.raises(ValueError, match="beta_payoff=-0.1"):
+        _learner(rates=MetaRates(alpha=0.1, beta_utility=0.1, beta_payoff=-0.1))
+
+
+def test_empty_sequence_and_mismatched_team_sizes():
+    seq = task_sequence("matrix", "climbing")
+    with pytest.raises(ValueError, match="train_tasks=\\(\\)"):
+        _learner(TaskSequence("matrix", "x", (), seq.test_task))
+    mixed = TaskSequence("navigation", "x", (_nav("I"), _nav("V")), _nav("IV"))
+    with pytest.raises(ValueError, match="train_tasks\\[1\\] has .*same network shape"):
+        _learner(mixed)
