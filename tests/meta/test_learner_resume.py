@@ -1,0 +1,88 @@
+"""A MetaLearner killed mid-run and restarted on the same workdir ends exactly as an uninterrupted run."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import torch
+from tensordict import TensorDict
+
+from c3f.envs import TaskSequence, make_task
+from c3f.meta import DCGConfig, DCGMethod, MetaLearner, MetaRates
+
+TINY = {"hidden_size": 8, "batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
+SETTINGS = {
+    "mode": "fomaml",
+    "meta_train_episodes": 12,
+    "meta_test_episodes": 8,
+    "eval_every": 4,
+    "eval_episodes": 1,
+}
+
+_SCRIPT = textwrap.dedent(
+    """
+    import dataclasses, sys
+    import torch
+    torch.set_num_threads(1)
+    from c3f.envs import TaskSequence, make_task
+    from c3f.meta import DCGConfig, DCGMethod, MetaLearner, MetaRates
+
+    def nav(name):
+        task = make_task("navigation", name)
+        return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
+
+    workdir, out = sys.argv[1], sys.argv[2]
+    sequence = TaskSequence("navigation", "tiny", (nav("I"), nav("II")), nav("IV"))
+    learner = MetaLearner(sequence, DCGMethod(DCGConfig(**{tiny!r})), rates=MetaRates(alpha=0.1, beta_utility=0.05),
+                          seed=7, workdir=workdir, checkpoint_every=2, **{settings!r})
+    result = learner.run()
+    torch.save({{"params": result.meta_test["params"].to_dict(),
+                 "returns": result.meta_test["episode_returns"]}}, out)
+    """
+).format(tiny=TINY, settings=SETTINGS)
+
+
+def _nav(name):
+    task = make_task("navigation", name)
+    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
+
+
+def test_killed_meta_learner_resumes_bit_identical(tmp_path):
+    script, workdir, out = tmp_path / "run.py", tmp_path / "work", tmp_path / "out.pt"
+    script.write_text(_SCRIPT)
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "RL_WARNINGS": "0"}
+
+    def launch():
+        cmd = [sys.executable, str(script), str(workdir), str(out)]
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
+
+    proc = launch()
+    first = workdir / "checkpoints" / "meta_train_1.pt"  # the second sub-task's run has begun
+    deadline = time.monotonic() + 180
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.kill()  # SIGKILL, mid-run
+    assert proc.wait() == -9, "the run finished before it could be killed"
+    assert not out.exists()
+    done_task = workdir / "checkpoints" / "meta_train_0.pt"
+    stamp = done_task.stat().st_mtime_ns
+    assert launch().wait(timeout=300) == 0
+    # The restart resumed: the finished first sub-task was loaded, not trained (and saved) again.
+    assert done_task.stat().st_mtime_ns == stamp
+    resumed = torch.load(out, weights_only=True)
+
+    sequence = TaskSequence("navigation", "tiny", (_nav("I"), _nav("II")), _nav("IV"))
+    learner = MetaLearner(
+        sequence,
+        DCGMethod(DCGConfig(**TINY)),
+        rates=MetaRates(alpha=0.1, beta_utility=0.05),
+        seed=7,
+        **SETTINGS,
+    )
+    full = learner.run().meta_test
+    params = TensorDict(resumed["params"])
+    assert all(torch.equal(params[k], full["params"][k]) for k in full["params"].keys(True, True))
+    assert resumed["returns"] == full["episode_returns"]
