@@ -82,19 +82,23 @@ class PayoffHead(nn.Module):
         self.net = mlp(2 * hidden_size, hidden_layers, out)
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:
-        ef = self.graph.edges_from.to(history.device)
-        et = self.graph.edges_to.to(history.device)
-        h_from, h_to = history[..., ef, :], history[..., et, :]
-        # Both orders through one network call: [2, *, E, 2H].
-        pairs = torch.stack([torch.cat([h_from, h_to], -1), torch.cat([h_to, h_from], -1)])
-        out = self.net(pairs)
+        # Directed edge d < E is (i, j), d >= E is (j, i): both orders of every edge.
+        senders, receivers, _ = self.graph.directed_edges(history.device)
+        # The first layer is linear in [h_i, h_j]: W [h_i; h_j] + b = W_1 h_i + W_2 h_j + b, so it is
+        # applied to the N agents and gathered per directed edge, not to 2E concatenated pairs.
+        first = self.net[0]
+        hidden = history.shape[-1]
+        z = nn.functional.linear(history, first.weight[:, :hidden])[..., senders, :]
+        z = z + nn.functional.linear(history, first.weight[:, hidden:], first.bias)[..., receivers, :]
+        out = self.net[1:](z) if len(self.net) > 1 else z  # [*, 2E, out]
         a = self.n_actions
         if self.rank is None:
             f = out.unflatten(-1, (a, a))
         else:
             factors = out.unflatten(-1, (self.rank, 2, a))
             f = torch.einsum("...ki,...kj->...ij", factors[..., 0, :], factors[..., 1, :])
-        return 0.5 * (f[0] + f[1].transpose(-1, -2))
+        e = self.graph.n_edges
+        return 0.5 * (f[..., :e, :, :] + f[..., e:, :, :].transpose(-1, -2))
 
 
 class StateValueHead(nn.Module):

@@ -45,6 +45,27 @@ def test_sequence_mode_equals_step_by_step_rollout_across_resets(n_actions):
     assert torch.equal(other[0, :4], seq_out[0, :4]) and not torch.allclose(other[0, 4:], seq_out[0, 4:])
 
 
+def test_fused_unroll_without_resets_equals_stepping_the_cell_values_and_gradients():
+    # No reset after t = 0: the encoder takes its fused torch.gru path; the oracle steps the GRUCell.
+    b, t, n, f = 2, 7, 3, 4
+    enc = MultiAgentGRUEncoder(f, hidden_size=5, n_actions=2)
+    seq = _sequence(b, t, n, f, 2)
+    with set_recurrent_mode(True):
+        fused = enc(seq.clone())["agents", "history"]
+    x = torch.relu(enc.embed(torch.cat([seq["agents", "observation"], seq["agents", "prev_action"]], -1)))
+    h, steps = torch.zeros(b, n, 5), []
+    for k in range(t):
+        h = enc.cell(x[:, k].reshape(-1, 5), h.reshape(-1, 5)).view(b, n, 5)
+        steps.append(h)
+    stepped = torch.stack(steps, 1)
+    torch.testing.assert_close(fused, stepped, rtol=0, atol=1e-6)
+    weights = torch.randn_like(fused)
+    grads_fused = torch.autograd.grad((fused * weights).sum(), list(enc.parameters()))
+    grads_step = torch.autograd.grad((stepped * weights).sum(), list(enc.parameters()))
+    for g_fused, g_step in zip(grads_fused, grads_step, strict=True):
+        torch.testing.assert_close(g_fused, g_step, rtol=1e-5, atol=1e-6)
+
+
 def test_sequence_mode_starts_from_the_stored_state():
     enc = MultiAgentGRUEncoder(2, hidden_size=3)
     seq = _sequence(2, 4, 3, 2)
@@ -74,10 +95,11 @@ def test_encoder_rejects_wrong_observation_size():
         enc(td)
 
 
+@pytest.mark.parametrize("hidden_layers", [(), (7,)])
 @pytest.mark.parametrize("rank", [None, 2])
-def test_payoffs_are_the_symmetrised_head_outputs(rank):
+def test_payoffs_are_the_symmetrised_head_outputs(rank, hidden_layers):
     graph = CoordinationGraph.full(3)
-    head = PayoffHead(4, 3, graph, rank=rank)
+    head = PayoffHead(4, 3, graph, rank=rank, hidden_layers=hidden_layers)
     h = torch.randn(2, 3, 4)
     p = head(h)
     for e, (i, j) in enumerate(graph.pairs()):
