@@ -9,36 +9,41 @@ sub-tasks, one meta-testing sub-task, ``c3f.envs.task_sequence("navigation", k)`
 * **DCG-transfer** (``MetaLearner.sequential_transfer``): DCG trained on the meta-training sub-tasks in
   turn, each run initialising the next, then the same fine-tuning.
 
+Both fine-tune with the same settings and seed: epsilon restarts at ``--fine-tune-eps-start`` (0.3), not
+at 1, so the meta-test returns measure the transferred policy rather than a fresh round of exploration.
+
 Outputs, under ``--outdir``:
 
 * ``table.md`` / ``table.csv``: per method, ACT(s) = mean wall time per meta-training episode (the
-  ``time_s`` of every episode's collection + learning) and the mean training return at three
-  meta-test episodes: the 50th / 100th / 150th of the paper's 150, or for shorter budgets the episodes
-  closest to 1/3, 2/3 and 3/3 of ``--meta-test-episodes`` (the columns carry the actual numbers).
+  ``time_s`` of every episode's collection + learning), the meta-test training return (epsilon-greedy)
+  at three meta-test episodes -- the 50th / 100th / 150th of the paper's 150, or for shorter budgets the
+  episodes closest to 1/3, 2/3 and 3/3 of ``--meta-test-episodes`` (the columns carry the actual
+  numbers) -- and the greedy return after those episodes (the periodic evaluation closest to them).
   Brackets are 95 % percentile-bootstrap confidence intervals over seeds (10k resamples, numpy
   ``Generator`` with a fixed seed); with one seed every resample is that seed, so the interval collapses
   to the point.
 * ``learning_curve.png``: the meta-test training return per episode, mean over seeds with the
   bootstrap band, one line per method.
-* ``trajectories.png``: a Fig. 4-style greedy rollout of the C3F policy of the first seed on the
-  meta-testing sub-task. The MetaLearner returns only the parameters at the end of meta-testing, so
-  this is the policy after the LAST meta-test episode (after the 150th with ``--paper``, not the 50th
-  of Fig. 4); the title says which.
-* ``runs/<config hash>/<method>/seed<k>/``: the MetaLearner's CSV logs and checkpoints. A rerun with
-  the same settings resumes (finished runs are loaded, not retrained); changed settings get a fresh
-  folder.
+* ``trajectories.png``: Fig. 4: a greedy rollout on the meta-testing sub-task of the C3F policy of the
+  first seed after the first reported meta-test episode (the 50th with ``--paper``).
+* ``runs/<config hash>/<method>/seed<k>/``: the MetaLearner's CSV logs (and wandb files with
+  ``--wandb``) and checkpoints. A rerun with the same settings resumes (finished runs are loaded, not
+  retrained; a killed run continues from its last checkpoint); changed settings get a fresh folder.
 
 The default is a QUICK configuration (3 seeds, 30 meta-train episodes per sub-task, 30 meta-test
-episodes, hidden 16, episodes cut to 20 steps, a short epsilon schedule): about 70 s on 2 CPU
-cores (measured: 68 s, ~21 s per seed), a smoke test of the whole protocol, not a result. ``--paper`` switches to the paper scale:
-200 meta-training episodes per sub-task, 150 meta-test episodes, GRU hidden size 64, the tasks' own
-100-step episodes, batches of 32 episodes, epsilon annealed over 50k steps, 30 seeds (0..29) -- hours
-of CPU time. Flags given besides ``--paper`` override its values.
+episodes, hidden 16, episodes cut to 20 steps, a short epsilon schedule): about a minute on 2 CPU
+cores, a smoke test of the whole protocol, not a result. ``--paper`` switches to the paper scale: 200
+meta-training episodes per sub-task, 150 meta-test episodes, GRU hidden size 64, the tasks' own
+100-step episodes, batches of 32 episodes, 30 seeds (0..29) -- CPU hours; ``--jobs 2`` runs two seeds at
+a time. Flags given besides ``--paper`` override its values.
+
+Configuration: the ``Config`` dataclass below; every field is a ``--flag`` (``--paper`` picks the
+``PAPER`` values first).
 
 Run:
     python examples/c3f_navigation.py [--sequence 1] [--seeds 0,1] [--mode maml] [--paper]
         [--meta-train-episodes 30] [--meta-test-episodes 30] [--hidden-size 16] [--max-steps 20]
-        [--outdir runs/c3f_navigation] [--threads 1] [--wandb]
+        [--outdir runs/c3f_navigation] [--threads 1] [--jobs 1] [--workers 1] [--wandb]
 """
 
 from __future__ import annotations
@@ -48,8 +53,9 @@ import csv
 import dataclasses
 import hashlib
 import json
-import os
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,15 +93,19 @@ class Config:
     batch_episodes: int = 2  # episodes per gradient step, also the MAML support / query batch
     buffer_episodes: int = 500
     target_update_episodes: int = 200
-    eps_anneal_steps: int = 300  # env steps of the linear epsilon schedule (restarts in every run)
+    eps_anneal_steps: int = 300  # env steps of the linear epsilon schedule, 1 -> 0.05 (every training run)
+    fine_tune_eps_start: float = 0.3  # meta-test fine-tuning (both methods) starts from this epsilon
+    fine_tune_eps_anneal_steps: int = 150  # ... and anneals it to 0.05 over this many env steps
     lr: float = 5e-4  # RMSprop rate of the DCG runs
     alpha: float = 0.1  # MAML inner rate, eq. (4)
     beta_utility: float = 0.5  # outer rate of the utility module (and encoder)
     beta_payoff: float = 0.4  # outer rate of the payoff module ("a little smaller")
     bootstrap_resamples: int = 10_000
     outdir: str = "runs/c3f_navigation"
-    threads: int = 1  # torch intra-op threads; tiny networks run fastest on one
-    wandb: bool = False  # also log every per-episode return with torchrl's WandbLogger, offline
+    threads: int = 1  # torch intra-op threads per process; tiny networks run fastest on one
+    jobs: int = 1  # seeds run in this many processes at once (each seed: C3F, then DCG-transfer)
+    workers: int = 1  # MetaLearner worker processes for the independent meta-training sub-tasks
+    wandb: bool = False  # also log every phase to torchrl's WandbLogger, offline (files in each run dir)
     paper: bool = False  # the paper-scale configuration (PAPER below)
 
 
@@ -109,7 +119,11 @@ PAPER = dict(
     max_steps=100,
     hidden_size=64,
     batch_episodes=32,
-    eps_anneal_steps=50_000,
+    # The reference's 50k-step schedule would end after 500 episodes, past the 200 of a sub-task:
+    # here epsilon reaches 0.05 after 100 episodes of each meta-training run and after 50 of the
+    # meta-test fine-tuning.
+    eps_anneal_steps=10_000,
+    fine_tune_eps_anneal_steps=5_000,
 )
 
 
@@ -148,23 +162,29 @@ def make_sequence(cfg: Config):
     )
 
 
-def make_method(cfg: Config) -> DCGMethod:
-    return DCGMethod(
-        DCGConfig(
-            hidden_size=cfg.hidden_size,
-            lr=cfg.lr,
-            batch_episodes=cfg.batch_episodes,
-            buffer_episodes=cfg.buffer_episodes,
-            target_update_episodes=cfg.target_update_episodes,
-            eps_anneal_steps=cfg.eps_anneal_steps,
-        )
+def make_method(cfg: Config, fine_tune: bool = False) -> DCGMethod:
+    """DCG for the training runs, or (``fine_tune``) for the meta-test fine-tuning of both methods."""
+    config = DCGConfig(
+        hidden_size=cfg.hidden_size,
+        lr=cfg.lr,
+        batch_episodes=cfg.batch_episodes,
+        buffer_episodes=cfg.buffer_episodes,
+        target_update_episodes=cfg.target_update_episodes,
+        eps_anneal_steps=cfg.eps_anneal_steps,
     )
+    if fine_tune:
+        config = dataclasses.replace(
+            config, eps_start=cfg.fine_tune_eps_start, eps_anneal_steps=cfg.fine_tune_eps_anneal_steps
+        )
+    return DCGMethod(config)
 
 
 def run_dir(cfg: Config) -> Path:
     """``outdir/runs/<hash of the training settings>``: reruns resume, changed settings start afresh."""
     keep = {
-        k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("seeds", "outdir", "threads", "wandb")
+        k: v
+        for k, v in dataclasses.asdict(cfg).items()
+        if k not in ("seeds", "outdir", "threads", "jobs", "workers", "wandb")
     }
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
     return Path(cfg.outdir) / "runs" / digest
@@ -180,30 +200,34 @@ def make_learner(cfg: Config, seed: int, method: str) -> MetaLearner:
         meta_test_episodes=cfg.meta_test_episodes,
         eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes,
+        fine_tune_method=make_method(cfg, fine_tune=True),
         seed=seed,
         workdir=run_dir(cfg) / method / f"seed{seed}",
+        workers=cfg.workers,
+        wandb=cfg.wandb,
     )
 
 
+def _summary(train_results, test: dict) -> dict:
+    times = [m["time_s"] for r in train_results for m in r.episode_metrics]
+    return {
+        "act": float(np.mean(times)),
+        "returns": list(test["episode_returns"]),
+        "eval_at": list(test["eval_at"]),
+        "eval_returns": list(test["eval_returns"]),
+        "eval_params": list(test["eval_params"]),
+    }
+
+
 def run_seed(cfg: Config, seed: int) -> dict[str, dict]:
-    """Both methods for one seed: ``{method: {"act", "returns", "params"}}``."""
-    out = {}
-    learner = make_learner(cfg, seed, "C3F")
-    result = learner.run()
-    times = [m["time_s"] for r in result.train_results for m in r.episode_metrics]
-    out["C3F"] = {
-        "act": float(np.mean(times)),
-        "returns": list(result.meta_test["episode_returns"]),
-        "params": result.meta_test["params"],
-    }
+    """Both methods for one seed: ``{method: {"act", "returns", "eval_at", "eval_returns", "eval_params"}}``."""
+    torch.set_num_threads(cfg.threads)
+    result = make_learner(cfg, seed, "C3F").run()
     transfer = make_learner(cfg, seed, "DCG-transfer").sequential_transfer()
-    times = [m["time_s"] for r in transfer["train_results"] for m in r.episode_metrics]
-    out["DCG-transfer"] = {
-        "act": float(np.mean(times)),
-        "returns": list(transfer["test"]["episode_returns"]),
-        "params": transfer["test"]["params"],
+    return {
+        "C3F": _summary(result.train_results, result.meta_test),
+        "DCG-transfer": _summary(transfer["train_results"], transfer["test"]),
     }
-    return out
 
 
 # -- statistics, table and figures ----------------------------------------------------------------
@@ -224,15 +248,30 @@ def checkpoints(n_episodes: int) -> list[int]:
     return sorted({max(1, round(n_episodes * k / 3)) for k in (1, 2, 3)})
 
 
+def nearest_eval(eval_at: list[int], episode: int) -> int:
+    """The index of the greedy evaluation closest to ``episode`` (the latest of equally close ones)."""
+    return min(range(len(eval_at)), key=lambda i: (abs(eval_at[i] - episode), -eval_at[i]))
+
+
 def make_table(cfg: Config, results: list[dict]) -> tuple[list[str], list[list[str]]]:
     points = checkpoints(cfg.meta_test_episodes)
-    header = ["method", "ACT(s)", *[f"return @ ep {p}" for p in points]]
+    eval_at = results[0]["C3F"]["eval_at"]
+    greedy_points = sorted({eval_at[nearest_eval(eval_at, p)] for p in points})
+    header = [
+        "method",
+        "ACT(s)",
+        *[f"return @ ep {p}" for p in points],
+        *[f"greedy @ ep {p}" for p in greedy_points],
+    ]
     rows = []
     for method in METHODS:
         act = np.array([r[method]["act"] for r in results])
         returns = np.array([r[method]["returns"] for r in results])  # [S, episodes]
+        greedy = np.array([r[method]["eval_returns"] for r in results])  # [S, evaluations]
+        columns = [act, *[returns[:, p - 1] for p in points]]
+        columns += [greedy[:, eval_at.index(p)] for p in greedy_points]
         cells = [method]
-        for values in (act, *[returns[:, p - 1] for p in points]):
+        for values in columns:
             mean, lo, hi = bootstrap_ci(values, cfg.bootstrap_resamples)
             cells.append(f"{mean:.3f} [{lo:.3f}, {hi:.3f}]")
         rows.append(cells)
@@ -249,8 +288,10 @@ def write_table(cfg: Config, header: list[str], rows: list[list[str]], outdir: P
         f"Navigation sequence {cfg.sequence}, C3F mode {cfg.mode}, {n} seed(s), "
         f"{cfg.meta_train_episodes} meta-train episodes per sub-task, {cfg.meta_test_episodes} meta-test "
         f"episodes, max_steps {cfg.max_steps or 'task default'}, hidden {cfg.hidden_size}. "
-        "Mean [95% percentile-bootstrap CI over seeds]; ACT(s) = mean wall time per meta-training episode; "
-        "returns are meta-test training returns."
+        "Mean [95% percentile-bootstrap CI over seeds]; ACT(s) = mean wall time per meta-training episode "
+        "(collection + learning); 'return' = the meta-test training return of that episode (epsilon-greedy, "
+        f"epsilon from {cfg.fine_tune_eps_start} to 0.05 over {cfg.fine_tune_eps_anneal_steps} steps); "
+        f"'greedy' = the mean return of {cfg.eval_episodes} greedy episode(s) after that many meta-test episodes."
     )
     if n == 1:
         note += " With one seed the CI collapses to the point."
@@ -284,14 +325,18 @@ def plot_learning_curve(cfg: Config, results: list[dict], path: Path) -> None:
     fig.savefig(path)
 
 
-def plot_c3f_rollout(cfg: Config, params, seed: int, path: Path) -> None:
-    """A greedy rollout of ``params`` on the meta-testing sub-task, drawn like Fig. 4."""
+def plot_c3f_rollout(cfg: Config, result: dict, seed: int, path: Path) -> None:
+    """Fig. 4: a greedy rollout on the meta-testing sub-task of the C3F policy after the meta-test
+    episode closest to the first reported point (the 50th of 150)."""
+    episode = checkpoints(cfg.meta_test_episodes)[0]
+    index = nearest_eval(result["eval_at"], episode)
+    episode = result["eval_at"][index]
     task = make_sequence(cfg).test_task
     torch.manual_seed(seed)
     env = task.make_env()
     limit = task.config.max_steps
     parts = make_method(cfg).build(env)
-    parts.loss.value_network_params.data.update_(params.detach())
+    parts.loss.value_network_params.data.update_(result["eval_params"][index].detach())
     env = env.append_transform(parts.actor.env_transforms(env.n_agents)).append_transform(
         StepCounter(max_steps=limit)
     )
@@ -300,28 +345,10 @@ def plot_c3f_rollout(cfg: Config, params, seed: int, path: Path) -> None:
         rollout = env.rollout(limit, parts.actor, break_when_any_done=True)
     env.close()
     title = (
-        f"C3F ({cfg.mode}), task {task.name}, seed {seed}: greedy rollout\n"
-        f"after the last ({cfg.meta_test_episodes}th) meta-test episode, return {float(rollout['next', 'reward'].sum()):.2f}"
+        f"C3F ({cfg.mode}), task {task.name}, seed {seed}: greedy rollout after meta-test episode "
+        f"{episode}, return {float(rollout['next', 'reward'].sum()):.2f}"
     )
     plot_rollout(rollout, task.config, title=title, path=path)
-
-
-def log_wandb(cfg: Config, results: list[dict], seeds: list[int]) -> None:
-    os.environ["WANDB_MODE"] = "offline"
-    os.environ["WANDB_SILENT"] = "true"
-    from torchrl.record.loggers.wandb import WandbLogger
-
-    logger = WandbLogger(
-        exp_name=f"c3f_navigation_seq{cfg.sequence}_{cfg.mode}",
-        offline=True,
-        save_dir=str(Path(cfg.outdir) / "wandb"),
-        project="c3f",
-    )
-    for seed, result in zip(seeds, results, strict=True):
-        for method in METHODS:
-            for j, value in enumerate(result[method]["returns"]):
-                logger.log_scalar(f"{method}/seed{seed}/meta_test_return", float(value), step=j)
-    logger.experiment.finish()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -333,20 +360,23 @@ def main(argv: list[str] | None = None) -> None:
     seq = make_sequence(cfg)
     print(
         f"c3f navigation: sequence {cfg.sequence} ({', '.join(t.name for t in seq.train_tasks)} -> "
-        f"{seq.test_task.name}), C3F mode {cfg.mode}, seeds {seeds}"
+        f"{seq.test_task.name}), C3F mode {cfg.mode}, seeds {seeds}, {cfg.jobs} job(s)"
     )
-    results = []
-    for seed in seeds:
-        start = time.perf_counter()
-        results.append(run_seed(cfg, seed))
-        final = {m: results[-1][m]["returns"][-1] for m in METHODS}
-        print(f"seed {seed}: {time.perf_counter() - start:.1f} s, last meta-test returns {final}")
+    start = time.perf_counter()
+    if cfg.jobs > 1:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
+            results = list(pool.map(run_seed, [cfg] * len(seeds), seeds))
+    else:
+        results = [run_seed(cfg, seed) for seed in seeds]
+    for seed, result in zip(seeds, results, strict=True):
+        final = {m: round(result[m]["returns"][-1], 2) for m in METHODS}
+        print(f"seed {seed}: last meta-test training returns {final}")
+    print(f"{len(seeds)} seed(s) in {time.perf_counter() - start:.1f} s")
     header, rows = make_table(cfg, results)
     text = write_table(cfg, header, rows, outdir)
     plot_learning_curve(cfg, results, outdir / "learning_curve.png")
-    plot_c3f_rollout(cfg, results[0]["C3F"]["params"], seeds[0], outdir / "trajectories.png")
-    if cfg.wandb:
-        log_wandb(cfg, results, seeds)
+    plot_c3f_rollout(cfg, results[0]["C3F"], seeds[0], outdir / "trajectories.png")
     print(f"outputs in {outdir}: table.md, table.csv, learning_curve.png, trajectories.png")
     print(text)
 

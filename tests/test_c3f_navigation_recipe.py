@@ -37,7 +37,11 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
 
     with open(tmp_path / "table.csv", newline="") as f:
         rows = list(csv.reader(f))
-    assert rows[0] == ["method", "ACT(s)", "return @ ep 1", "return @ ep 2", "return @ ep 3"]
+    # greedy evaluations at 0 and 3 (--eval-every 3) are the closest to episodes 1, 2, 3
+    assert rows[0] == [
+        *("method", "ACT(s)", "return @ ep 1", "return @ ep 2", "return @ ep 3"),
+        *("greedy @ ep 0", "greedy @ ep 3"),
+    ]
     assert [r[0] for r in rows[1:]] == ["C3F", "DCG-transfer"]
     for row in rows[1:]:
         for cell in row[1:]:

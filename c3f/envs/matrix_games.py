@@ -73,6 +73,8 @@ class MatrixGameEnv(EnvBase):
     """
 
     group = "agents"
+    #: every game is one step long
+    max_steps = 1
 
     def __init__(
         self,

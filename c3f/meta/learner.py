@@ -3,7 +3,8 @@
 :class:`MetaLearner` orchestrates the phases over a :class:`~c3f.envs.TaskSequence`:
 
 1. :meth:`MetaLearner.meta_train`: one independent :class:`~c3f.meta.SubTaskTrainer` per
-   meta-training sub-task, one after another (seed derived from ``(seed, task index)``).
+   meta-training sub-task (seed derived from ``(seed, task index)``), one after another or in
+   ``workers`` worker processes (same results); for ``multitask``, one run on all sub-tasks.
 2. :meth:`MetaLearner.meta_update`: integrates the sub-task policies into the meta policy
    ``theta_m`` with :func:`~c3f.meta.meta_step` (MAML, first-order MAML, Reptile; ``multitask`` is
    the ablation without a meta-update, see :class:`MetaLearner`).
@@ -28,9 +29,11 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,32 +44,25 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from c3f.envs.conventions import env_sizes, episode_limit
+from c3f.meta._checks import is_int, is_real, positive_int
 from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
-from c3f.meta.training import (
-    DCGMethod,
-    RunResult,
-    SubTaskTrainer,
-    _env_sizes,
-    _episode_limit,
-    _is_int,
-    derive_seed,
-    episode_seed,
-)
+from c3f.meta.training import DCGMethod, RunResult, SubTaskTrainer, derive_seed, episode_seed
 
 __all__ = ["MetaLearner", "MetaResult"]
 
 # Phase ids for the derived seeds: distinct streams for every phase and task.
-_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER = range(5)
-
-
-def _positive(name: str, value: Any) -> int:
-    if not (_is_int(value) and value >= 1):
-        raise ValueError(f"{name}={value!r}; expected an int >= 1")
-    return int(value)
+_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT = range(6)
+# DCGConfig fields that shape the network: the fine-tuning method must agree on them.
+_NETWORK_FIELDS = ("hidden_size", "rank", "last_action", "graph")
 
 
 def _optional_positive(name: str, value: Any) -> int | None:
-    return None if value is None else _positive(name, value)
+    return None if value is None else positive_int(name, value)
+
+
+def _task_name(task: Any) -> str:
+    return str(getattr(task, "name", type(task).__name__))
 
 
 def _make_env(task: Any):
@@ -83,6 +79,25 @@ def _seeded(seed: int) -> Iterator[None]:
         yield
     finally:
         torch.random.set_rng_state(state)
+
+
+def _train_in_worker(trainer_kwargs: dict[str, Any], threads: int) -> None:
+    """A worker process's job: one :class:`SubTaskTrainer` run to its final checkpoint."""
+    torch.set_num_threads(threads)
+    SubTaskTrainer(**trainer_kwargs).run()
+
+
+def _progress_callback(bar: Any) -> Callable[[int, dict[str, float]], None]:
+    """An ``on_episode`` hook that moves ``bar`` to the episode and shows return, epsilon, loss."""
+
+    def update(episode: int, row: dict[str, float]) -> None:
+        bar.update(episode + 1 - bar.n)
+        bar.set_postfix(
+            {"return": f"{row['return']:.2f}", "eps": f"{row['epsilon']:.3f}", "loss": f"{row['loss']:.4g}"},
+            refresh=False,
+        )
+
+    return update
 
 
 def _mean_params(params: Sequence[TensorDictBase]) -> TensorDict:
@@ -125,16 +140,17 @@ class MetaLearner:
     first meta-training task's env; each loss bootstraps from the parameters it is evaluated at
     (``target_params=None``: the sub-tasks' target networks are not kept by the runs).
 
-    **multitask (ablation).** Here: *parameter averaging without meta-update* --
-    ``theta_m`` is the mean of the independently trained sub-task parameters and
-    :func:`~c3f.meta.meta_step` leaves it unchanged. This is NOT joint training of one network on
-    all sub-tasks' data (the paper's ablation); that variant is not implemented.
+    **multitask (ablation).** Joint training, no meta-update: one network is trained on all
+    meta-training sub-tasks at once (:class:`~c3f.meta.SubTaskTrainer` given the task list:
+    episodes alternate between the sub-tasks, one shared replay buffer) for the same total budget,
+    ``len(train_tasks) * meta_train_episodes`` episodes; its parameters are the meta policy.
 
-    **Meta-testing** fine-tunes ``theta_m`` with a :class:`~c3f.meta.SubTaskTrainer` on the test
-    task in chunks of ``eval_every`` episodes (resuming from the same checkpoint, which gives the
-    same parameters as one uninterrupted run) and evaluates the greedy policy
-    (``ExplorationType.DETERMINISTIC``) for ``eval_episodes`` episodes on fresh envs with fixed
-    seeds before the first episode, after every chunk and at the end.
+    **Meta-testing** fine-tunes ``theta_m`` with a :class:`~c3f.meta.SubTaskTrainer` of
+    ``fine_tune_method`` on the test task in chunks of ``eval_every`` episodes (resuming from the
+    same checkpoint, which gives the same parameters as one uninterrupted run) and evaluates the
+    greedy policy (``ExplorationType.DETERMINISTIC``) for ``eval_episodes`` episodes on fresh envs
+    with fixed seeds before the first episode, after every chunk and at the end. The sequential
+    transfer baseline is fine-tuned the same way, with the same seed.
 
     Args:
         sequence: the task sequence (``train_tasks``, ``test_task``).
@@ -149,20 +165,38 @@ class MetaLearner:
         support_batch_episodes, query_batch_episodes: MAML batch sizes in episodes (default: the
             method's ``batch_episodes``).
         inner_steps: MAML inner steps of eq. (4) (default 1).
+        max_grad_norm: MAML's gradient-norm clip of every inner gradient and every task's query
+            gradient (default 10.0, DCG training's ``grad_clip`` default; None: plain, unclipped
+            MAML, see :func:`~c3f.meta.maml_meta_gradient`).
         eval_every: episodes between greedy evaluations of the meta-test (default 10).
         eval_episodes: greedy episodes per evaluation (default 5).
+        fine_tune_method: the method of the meta-test fine-tuning, for C3F and the baseline alike
+            (default: ``method``); e.g. ``method`` with a lower ``eps_start``, so that fine-tuning
+            does not restart exploration from scratch. It must build the same network
+            (``hidden_size``, ``rank``, ``last_action``, ``graph``).
         seed: the run's seed (every phase derives its seed from it).
-        workdir: where checkpoints and CSV logs go (None: neither; meta-testing then chunks through
-            a temporary directory). A rerun with the same ``workdir`` resumes the sub-task runs;
-            checkpoints are keyed by phase and task index only (``checkpoints/meta_train_<i>.pt``,
-            ``meta_test.pt``, ``transfer_train_<i>.pt``, ``transfer_test.pt``), so use a fresh
-            ``workdir`` per configuration (a finished checkpoint is loaded, not retrained). CSV logs
-            go to ``logs/<phase>/`` (torchrl ``CSVLogger``).
+        workdir: where checkpoints and logs go (None: neither; meta-testing and parallel
+            meta-training then go through a temporary directory). A rerun with the same ``workdir``
+            resumes the sub-task runs; checkpoints are keyed by phase and task index only
+            (``checkpoints/meta_train_<i>.pt``, ``meta_train_joint.pt``, ``meta_test.pt``,
+            ``transfer_train_<i>.pt``, ``transfer_test.pt``), so use a fresh ``workdir`` per
+            configuration (a finished checkpoint is loaded, not retrained). CSV logs go to
+            ``logs/<phase>/`` (torchrl ``CSVLogger``).
         checkpoint_every: episodes between checkpoints of each sub-task run.
+        workers: worker processes for the independent meta-training runs (default 1: in this
+            process, one after another). The results are the same either way: every run is seeded
+            on its own and writes its final checkpoint, from which this process loads it. Each
+            worker uses this process's torch thread count.
+        progress: a tqdm progress bar per phase (episodes; return, epsilon and loss of the last
+            episode). None (default): only when stderr is a terminal.
+        wandb: also log every phase's per-episode returns to torchrl's ``WandbLogger`` in offline
+            mode (no account, no network; files under ``workdir/wandb`` or ``./wandb``), one wandb
+            run for :meth:`run` and one for :meth:`sequential_transfer`.
 
     Raises:
-        ValueError: an unknown mode, bad rates, an empty task sequence, non-positive episode counts
-            or batch sizes, or tasks whose observation / action / team sizes differ.
+        ValueError: an unknown mode, bad rates, an empty task sequence, non-positive episode counts,
+            batch sizes or workers, tasks whose observation / action / team sizes differ, or a
+            ``fine_tune_method`` with another network shape.
     """
 
     def __init__(
@@ -178,11 +212,16 @@ class MetaLearner:
         support_batch_episodes: int | None = None,
         query_batch_episodes: int | None = None,
         inner_steps: int = 1,
+        max_grad_norm: float | None = 10.0,
         eval_every: int = 10,
         eval_episodes: int = 5,
+        fine_tune_method: DCGMethod | None = None,
         seed: int = 0,
         workdir: str | os.PathLike | None = None,
         checkpoint_every: int = 10,
+        workers: int = 1,
+        progress: bool | None = None,
+        wandb: bool = False,
     ) -> None:
         self.mode = MetaMode(mode)
         if not isinstance(rates, MetaRates):
@@ -194,30 +233,51 @@ class MetaLearner:
             raise ValueError("sequence.test_task=None; expected a task")
         if not (hasattr(method, "build") and hasattr(method, "config")):
             raise ValueError(f"method={method!r}; expected a DCGMethod")
+        fine_tune_method = method if fine_tune_method is None else fine_tune_method
+        if not (hasattr(fine_tune_method, "build") and hasattr(fine_tune_method, "config")):
+            raise ValueError(f"fine_tune_method={fine_tune_method!r}; expected a DCGMethod or None")
+        for name in _NETWORK_FIELDS:
+            mine, theirs = getattr(fine_tune_method.config, name), getattr(method.config, name)
+            if mine != theirs:
+                raise ValueError(
+                    f"fine_tune_method.config.{name}={mine!r}; expected method.config.{name}={theirs!r} "
+                    "(the fine-tuned network loads the meta policy)"
+                )
+        if progress not in (None, True, False):
+            raise ValueError(f"progress={progress!r}; expected None, True or False")
+        if not isinstance(wandb, bool):
+            raise ValueError(f"wandb={wandb!r}; expected a bool")
         self.sequence, self.method, self.rates = sequence, method, rates
+        self.fine_tune_method = fine_tune_method
         self.train_tasks, self.test_task = train_tasks, sequence.test_task
-        self.meta_train_episodes = _positive("meta_train_episodes", meta_train_episodes)
-        self.meta_test_episodes = _positive("meta_test_episodes", meta_test_episodes)
-        self.meta_updates = _positive("meta_updates", meta_updates)
+        self.meta_train_episodes = positive_int("meta_train_episodes", meta_train_episodes)
+        self.meta_test_episodes = positive_int("meta_test_episodes", meta_test_episodes)
+        self.meta_updates = positive_int("meta_updates", meta_updates)
         self.support_batch_episodes = _optional_positive("support_batch_episodes", support_batch_episodes)
         self.query_batch_episodes = _optional_positive("query_batch_episodes", query_batch_episodes)
-        self.inner_steps = _positive("inner_steps", inner_steps)
-        self.eval_every = _positive("eval_every", eval_every)
-        self.eval_episodes = _positive("eval_episodes", eval_episodes)
-        if not (_is_int(seed) and seed >= 0):
+        self.inner_steps = positive_int("inner_steps", inner_steps)
+        if max_grad_norm is not None and not (is_real(max_grad_norm) and max_grad_norm > 0):
+            raise ValueError(f"max_grad_norm={max_grad_norm!r}; expected None or a finite float > 0")
+        self.max_grad_norm = max_grad_norm
+        self.eval_every = positive_int("eval_every", eval_every)
+        self.eval_episodes = positive_int("eval_episodes", eval_episodes)
+        if not (is_int(seed) and seed >= 0):
             raise ValueError(f"seed={seed!r}; expected an int >= 0")
         self.seed = int(seed)
-        self.checkpoint_every = _positive("checkpoint_every", checkpoint_every)
+        self.checkpoint_every = positive_int("checkpoint_every", checkpoint_every)
+        self.workers = positive_int("workers", workers)
+        self.progress, self.wandb = progress, wandb
         self.workdir = None if workdir is None else Path(workdir)
         self._check_sizes()
         self._loggers: dict[str, Any] = {}
+        self._wandb_logger: Any = None
 
     # -- helpers ----------------------------------------------------------------------------------
     def _check_sizes(self) -> None:
         sizes = {}
         for i, task in enumerate((*self.train_tasks, self.test_task)):
             env = _make_env(task)
-            sizes[i] = _env_sizes(env)[:3]
+            sizes[i] = env_sizes(env)[:3]
             env.close()
         first = sizes[0]
         for i, s in sizes.items():
@@ -235,42 +295,112 @@ class MetaLearner:
         path.parent.mkdir(parents=True, exist_ok=True)
         return path
 
+    def _bar(self, desc: str, total: int):
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, disable=None if self.progress is None else not self.progress)
+
+    def _start_wandb(self, protocol: str) -> None:
+        if not self.wandb:
+            return
+        os.environ.setdefault("WANDB_SILENT", "true")
+        from torchrl.record.loggers.wandb import WandbLogger
+
+        family, key = getattr(self.sequence, "family", "tasks"), getattr(self.sequence, "key", "")
+        self._wandb_logger = WandbLogger(
+            exp_name=f"{protocol}-{family}-{key}-seed{self.seed}",
+            offline=True,
+            save_dir=str(self.workdir if self.workdir is not None else Path.cwd()),
+            project="c3f",
+        )
+
+    def _finish_wandb(self) -> None:
+        if self._wandb_logger is not None:
+            self._wandb_logger.experiment.finish()
+            self._wandb_logger = None
+
     def _log(
         self, phase: str, name: str, values: Sequence[float], steps: Sequence[int] | None = None
     ) -> None:
+        steps = range(len(values)) if steps is None else steps
+        if self._wandb_logger is not None:
+            for step, value in zip(steps, values, strict=True):
+                self._wandb_logger.log_scalar(f"{phase}/{name}", float(value), step=int(step))
         if self.workdir is None:
             return
         if phase not in self._loggers:
             from torchrl.record.loggers.csv import CSVLogger
 
             self._loggers[phase] = CSVLogger(phase, log_dir=str(self.workdir / "logs"))
-        logger = self._loggers[phase]
-        for j, value in enumerate(values):
-            logger.log_scalar(name, float(value), step=j if steps is None else int(steps[j]))
+        for step, value in zip(steps, values, strict=True):
+            self._loggers[phase].log_scalar(name, float(value), step=int(step))
 
-    def _trainer(self, task: Any, episodes: int, seed: int, path: Path | None, init=None) -> SubTaskTrainer:
-        return SubTaskTrainer(
-            task,
-            self.method,
-            episodes=episodes,
-            seed=seed,
-            checkpoint_path=path,
-            checkpoint_every=self.checkpoint_every,
-            init_params=init,
-        )
+    def _trainer_kwargs(
+        self, task: Any, episodes: int, seed: int, path: Path | None, init=None, method=None
+    ) -> dict[str, Any]:
+        return {
+            "task_or_env_factory": task,
+            "method": self.method if method is None else method,
+            "episodes": episodes,
+            "seed": seed,
+            "checkpoint_path": path,
+            "checkpoint_every": self.checkpoint_every,
+            "init_params": init,
+        }
+
+    def _train(self, desc: str, **kwargs: Any) -> RunResult:
+        """One :class:`SubTaskTrainer` run (or its resumption) under a progress bar."""
+        with self._bar(desc, kwargs["episodes"]) as bar:
+            return SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
 
     # -- phase 1 ----------------------------------------------------------------------------------
     def meta_train(self) -> list[RunResult]:
-        """One independent DCG run of ``meta_train_episodes`` per meta-training sub-task, in turn."""
-        results = []
-        for i, task in enumerate(self.train_tasks):
-            path = self._path(f"meta_train_{i}")
-            result = self._trainer(
-                task, self.meta_train_episodes, derive_seed(self.seed, _META_TRAIN, i), path
-            ).run()
-            self._log("meta_train", f"task{i}/return", result.episode_returns)
-            results.append(result)
+        """The sub-task policies: one independent DCG run of ``meta_train_episodes`` per
+        meta-training sub-task (in ``workers`` processes if more than one); for ``multitask`` one
+        joint run on all of them (a one-element list)."""
+        if self.mode is MetaMode.MULTITASK:
+            tasks = list(self.train_tasks)
+            kwargs = self._trainer_kwargs(
+                tasks,
+                self.meta_train_episodes * len(tasks),
+                derive_seed(self.seed, _JOINT),
+                self._path("meta_train_joint"),
+            )
+            result = self._train(f"meta-train jointly on {len(tasks)} tasks", **kwargs)
+            self._log("meta_train", "joint/return", result.episode_returns)
+            return [result]
+        with contextlib.ExitStack() as stack:
+            jobs = []
+            for i, task in enumerate(self.train_tasks):
+                path = self._path(f"meta_train_{i}")
+                if path is None and self.workers > 1:
+                    path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"meta_train_{i}.pt"
+                seed = derive_seed(self.seed, _META_TRAIN, i)
+                jobs.append(self._trainer_kwargs(task, self.meta_train_episodes, seed, path))
+            if self.workers > 1 and len(jobs) > 1:
+                self._train_in_workers(jobs)
+            results = []
+            for i, kwargs in enumerate(jobs):
+                # After the workers, each run resumes from its final checkpoint: loaded, not retrained.
+                result = self._train(
+                    f"meta-train {i + 1}/{len(jobs)} {_task_name(kwargs['task_or_env_factory'])}", **kwargs
+                )
+                self._log("meta_train", f"task{i}/return", result.episode_returns)
+                results.append(result)
         return results
+
+    def _train_in_workers(self, jobs: list[dict[str, Any]]) -> None:
+        context = multiprocessing.get_context("spawn")  # no fork of a process with torch threads
+        threads = torch.get_num_threads()
+        workers = min(self.workers, len(jobs))
+        with (
+            self._bar(f"meta-train {len(jobs)} tasks in {workers} workers", len(jobs)) as bar,
+            ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
+        ):
+            futures = [pool.submit(_train_in_worker, kwargs, threads) for kwargs in jobs]
+            for future in futures:
+                future.result()
+                bar.update(1)
 
     # -- phase 2 ----------------------------------------------------------------------------------
     def meta_update(self, results: Sequence[RunResult]) -> TensorDict:
@@ -285,7 +415,10 @@ class MetaLearner:
         cfg = self.method.config
         n_support = self.support_batch_episodes or cfg.batch_episodes
         n_query = self.query_batch_episodes or cfg.batch_episodes
-        with _seeded(derive_seed(self.seed, _META_UPDATE, 1)):
+        with (
+            _seeded(derive_seed(self.seed, _META_UPDATE, 1)),
+            self._bar(f"meta-update ({self.mode.value})", self.meta_updates) as bar,
+        ):
             for _ in range(self.meta_updates):
                 tasks = None
                 if self.mode.uses_meta_gradient:
@@ -299,7 +432,9 @@ class MetaLearner:
                     tasks=tasks,
                     task_params=task_params,
                     inner_steps=self.inner_steps,
+                    max_grad_norm=self.max_grad_norm,
                 )
+                bar.update(1)
         return theta
 
     @staticmethod
@@ -325,10 +460,10 @@ class MetaLearner:
         returns = []
         with _seeded(derive_seed(self.seed, _EVAL)):
             env = _make_env(task)
-            limit = _episode_limit(env, task)
+            limit = episode_limit(env, task)
             parts = self.method.build(env)
             parts.loss.value_network_params.data.update_(params.detach())
-            n_agents = _env_sizes(env)[2]
+            n_agents = env_sizes(env)[2]
             env = env.append_transform(parts.actor.env_transforms(n_agents)).append_transform(
                 StepCounter(max_steps=limit)
             )
@@ -344,15 +479,21 @@ class MetaLearner:
         seed = derive_seed(self.seed, _TEST)  # the same for C3F and the transfer baseline
         stops = list(range(self.eval_every, self.meta_test_episodes, self.eval_every))
         stops.append(self.meta_test_episodes)
-        eval_at, eval_returns = [0], [self.evaluate(init)]
+        eval_at, eval_returns, eval_params = [0], [self.evaluate(init)], [init.detach().clone()]
         with contextlib.ExitStack() as stack:
             path = self._path(name)
             if path is None:
                 path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
+            bar = stack.enter_context(
+                self._bar(f"{name.replace('_', '-')} {_task_name(self.test_task)}", stops[-1])
+            )
             for stop in stops:
-                result = self._trainer(self.test_task, stop, seed, path, init=init).run()
+                kwargs = self._trainer_kwargs(self.test_task, stop, seed, path, init, self.fine_tune_method)
+                result = SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
                 eval_at.append(stop)
                 eval_returns.append(self.evaluate(result.params))
+                eval_params.append(result.params)
+                bar.set_postfix_str(f"greedy return {np.mean(eval_returns[-1]):.2f}", refresh=False)
         self._log(name, "return", result.episode_returns)
         self._log(name, "eval_return", [float(np.mean(r)) for r in eval_returns], eval_at)
         return {
@@ -362,6 +503,7 @@ class MetaLearner:
             "eval_at": eval_at,
             "eval_returns": [float(np.mean(r)) for r in eval_returns],
             "eval_returns_all": eval_returns,
+            "eval_params": eval_params,
         }
 
     def meta_test(self, meta_params: TensorDictBase) -> dict[str, Any]:
@@ -369,9 +511,11 @@ class MetaLearner:
 
         Returns:
             ``{"params", "episode_returns", "episode_metrics", "eval_at", "eval_returns",
-            "eval_returns_all"}``: the final parameters, the per-episode training returns and
-            metrics, the episode counts at which the greedy policy was evaluated (0 = ``meta_params``
-            before fine-tuning), the mean greedy return there and every greedy return.
+            "eval_returns_all", "eval_params"}``: the final parameters, the per-episode training
+            returns and metrics, the episode counts at which the greedy policy was evaluated
+            (0 = ``meta_params`` before fine-tuning), the mean greedy return there, every greedy
+            return, and the parameters evaluated there (e.g. to draw the policy after the 50th
+            episode).
         """
         return self._fine_tune(meta_params, "meta_test")
 
@@ -383,22 +527,31 @@ class MetaLearner:
         Returns:
             ``{"train_results": [RunResult, ...], "test": <meta_test-like dict>}``.
         """
-        results, init = [], None
-        for i, task in enumerate(self.train_tasks):
-            result = self._trainer(
-                task,
-                self.meta_train_episodes,
-                derive_seed(self.seed, _TRANSFER, i),
-                self._path(f"transfer_train_{i}"),
-                init=init,
-            ).run()
-            self._log("transfer_train", f"task{i}/return", result.episode_returns)
-            results.append(result)
-            init = result.params
-        return {"train_results": results, "test": self._fine_tune(init, "transfer_test")}
+        self._start_wandb("transfer")
+        try:
+            results, init = [], None
+            for i, task in enumerate(self.train_tasks):
+                kwargs = self._trainer_kwargs(
+                    task,
+                    self.meta_train_episodes,
+                    derive_seed(self.seed, _TRANSFER, i),
+                    self._path(f"transfer_train_{i}"),
+                    init=init,
+                )
+                result = self._train(f"transfer {i + 1}/{len(self.train_tasks)} {_task_name(task)}", **kwargs)
+                self._log("transfer_train", f"task{i}/return", result.episode_returns)
+                results.append(result)
+                init = result.params
+            return {"train_results": results, "test": self._fine_tune(init, "transfer_test")}
+        finally:
+            self._finish_wandb()
 
     def run(self) -> MetaResult:
         """Meta-training, meta-update and meta-testing."""
-        results = self.meta_train()
-        meta_params = self.meta_update(results)
-        return MetaResult(meta_params, results, self.meta_test(meta_params))
+        self._start_wandb(f"c3f-{self.mode.value}")
+        try:
+            results = self.meta_train()
+            meta_params = self.meta_update(results)
+            return MetaResult(meta_params, results, self.meta_test(meta_params))
+        finally:
+            self._finish_wandb()

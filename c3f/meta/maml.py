@@ -285,6 +285,7 @@ def maml_meta_gradient(
     first_order: bool = False,
     *,
     inner_steps: int = 1,
+    max_grad_norm: float | None = None,
 ) -> TensorDict:
     """The MAML meta-gradient of eqs. (4)-(5): ``sum_i grad_{theta_m} L_query_i(theta'_i)``.
 
@@ -311,12 +312,18 @@ def maml_meta_gradient(
 
     Keyword Args:
         inner_steps: gradient steps of eq. (4) on the support batch (default 1).
+        max_grad_norm: if set, every inner gradient and every task's query gradient is rescaled to
+            at most this global L2 norm, as ``clip_grad_norm_`` does in DCG training (TD losses of
+            returns in the thousands have gradients of norm ~1e3: unclipped, one SGD step of eq. (4)
+            or (5) wipes the network out). The inner rescaling is differentiated through in second
+            order, so the result stays the exact gradient of the clipped-step objective.
 
     Returns:
         A TensorDict of gradients shaped like ``meta_params``, without graph.
 
     Raises:
-        ValueError: no task, a negative or non-finite ``alpha``, or ``inner_steps < 1``.
+        ValueError: no task, a negative or non-finite ``alpha`` or ``max_grad_norm``, or
+            ``inner_steps < 1``.
 
     Examples:
         >>> from c3f.modules import CoordinationGraph
@@ -344,6 +351,8 @@ def maml_meta_gradient(
     alpha = _check_rate("alpha", alpha)
     if isinstance(inner_steps, bool) or not isinstance(inner_steps, int) or inner_steps < 1:
         raise ValueError(f"inner_steps={inner_steps!r}; expected an int >= 1")
+    if max_grad_norm is not None and _check_rate("max_grad_norm", max_grad_norm) == 0.0:
+        raise ValueError(f"max_grad_norm={max_grad_norm!r}; expected None or a finite float > 0")
     keys = _keys(meta_params)
     # Fresh leaves: the caller's tensors (maybe nn.Parameters) get no .grad and keep their flags.
     theta = [meta_params.get(k).detach().requires_grad_(True) for k in keys]
@@ -352,7 +361,13 @@ def maml_meta_gradient(
     def grad(value: torch.Tensor, wrt: list[torch.Tensor], create_graph: bool) -> list[torch.Tensor]:
         # A parameter the loss does not reach (e.g. an unused head) has a zero gradient.
         grads = torch.autograd.grad(value, wrt, create_graph=create_graph, allow_unused=True)
-        return [torch.zeros_like(p) if g is None else g for g, p in zip(grads, wrt, strict=True)]
+        grads = [torch.zeros_like(p) if g is None else g for g, p in zip(grads, wrt, strict=True)]
+        if max_grad_norm is None:
+            return grads
+        # clip_grad_norm_'s rule (scale = c / (norm + 1e-6), capped at 1), out of place.
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        scale = torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0)
+        return [g * scale for g in grads]
 
     with torch.enable_grad():
         for task in tasks:
@@ -460,11 +475,13 @@ def meta_step(
     tasks: Sequence[MetaTask | tuple[TensorDictBase, TensorDictBase]] | None = None,
     task_params: Sequence[TensorDictBase] | None = None,
     inner_steps: int = 1,
+    max_grad_norm: float | None = None,
 ) -> TensorDict:
     """One meta-update in the given mode; returns the new meta parameters (not in place).
 
     * ``"maml"`` / ``"fomaml"``: :func:`meta_update` with :func:`maml_meta_gradient` (needs
-      ``loss`` and ``tasks``; ``rates.alpha`` is the inner step).
+      ``loss`` and ``tasks``; ``rates.alpha`` is the inner step; ``inner_steps`` and
+      ``max_grad_norm`` are passed on).
     * ``"reptile"``: :func:`reptile_update` (needs ``task_params``).
     * ``"multitask"``: no meta-update; a copy of ``meta_params``.
 
@@ -485,7 +502,13 @@ def meta_step(
         if loss is None or tasks is None:
             raise ValueError(f"mode={mode.value!r} needs loss and tasks (support and query batches)")
         grads = maml_meta_gradient(
-            loss, meta_params, tasks, rates.alpha, first_order=mode.first_order, inner_steps=inner_steps
+            loss,
+            meta_params,
+            tasks,
+            rates.alpha,
+            first_order=mode.first_order,
+            inner_steps=inner_steps,
+            max_grad_norm=max_grad_norm,
         )
         return meta_update(meta_params, grads, rates, groups)
     if mode is MetaMode.REPTILE:

@@ -23,8 +23,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
-import numbers
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -40,6 +38,8 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 from torchrl.envs import EnvBase, StepCounter
 from torchrl.objectives import HardUpdate
 
+from c3f.envs.conventions import env_sizes, episode_limit
+from c3f.meta._checks import check, is_int, is_real
 from c3f.modules.actors import DCGActor
 from c3f.modules.graph import CoordinationGraph
 from c3f.modules.network import DCGValueNetwork
@@ -52,19 +52,6 @@ CHECKPOINT_VERSION = 1
 
 # Stored besides the loss's in_keys: the padding mask and the time-limit flag.
 _EXTRA_KEYS = (("collector", "mask"), ("next", "truncated"))
-
-
-def _check(name: str, value: Any, ok: bool, expected: str) -> None:
-    if not ok:
-        raise ValueError(f"{name}={value!r}; expected {expected}")
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -125,22 +112,22 @@ class DCGConfig:
         positive_ints = ("hidden_size", "batch_episodes", "buffer_episodes", "target_update_episodes")
         for name in (*positive_ints, "eps_anneal_steps", "max_plus_iterations"):
             value = getattr(self, name)
-            _check(name, value, _is_int(value) and value >= 1, "an int >= 1")
-        _check(
+            check(name, value, is_int(value) and value >= 1, "an int >= 1")
+        check(
             "rank",
             self.rank,
-            self.rank is None or (_is_int(self.rank) and self.rank >= 1),
+            self.rank is None or (is_int(self.rank) and self.rank >= 1),
             "None or an int >= 1",
         )
         for name in ("last_action", "use_adjacency"):
-            _check(name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
+            check(name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
         for name in ("lr", "optim_eps", "grad_clip"):
             value = getattr(self, name)
-            _check(name, value, _is_real(value) and value > 0, "a finite float > 0")
+            check(name, value, is_real(value) and value > 0, "a finite float > 0")
         for name in ("optim_alpha", "gamma", "eps_start", "eps_end"):
             value = getattr(self, name)
-            _check(name, value, _is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
-        _check("graph", self.graph, self.graph in GRAPHS, f"one of {GRAPHS}")
+            check(name, value, is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
+        check("graph", self.graph, self.graph in GRAPHS, f"one of {GRAPHS}")
         if self.buffer_episodes < self.batch_episodes:
             raise ValueError(
                 f"buffer_episodes={self.buffer_episodes!r}; expected >= batch_episodes={self.batch_episodes!r}"
@@ -155,16 +142,6 @@ class Components(NamedTuple):
     loss: DCGLoss
     target_updater: HardUpdate
     optimizer: torch.optim.Optimizer
-
-
-def _env_sizes(env: EnvBase) -> tuple[int, int, int, bool]:
-    """(F, A, N, has_action_mask) from the env's specs (c3f env conventions)."""
-    obs_spec = env.full_observation_spec
-    action_spec = env.full_action_spec["agents", "action"]
-    n_agents, obs_size = obs_spec["agents", "observation"].shape[-2:]
-    n_actions = action_spec.space.n
-    has_mask = ("agents", "action_mask") in obs_spec.keys(True)
-    return int(obs_size), int(n_actions), int(n_agents), has_mask
 
 
 class DCGMethod:
@@ -199,7 +176,7 @@ class DCGMethod:
         ``env.append_transform(components.actor.env_transforms(N))`` before collecting.
         """
         cfg = self.config
-        obs_size, n_actions, n_agents, has_mask = _env_sizes(env)
+        obs_size, n_actions, n_agents, has_mask = env_sizes(env)
         graph = getattr(CoordinationGraph, cfg.graph)(n_agents)
         value_network = DCGValueNetwork(
             obs_size,
@@ -284,25 +261,6 @@ def episode_seed(seed: int, episode: int) -> int:
     return derive_seed(seed, episode)
 
 
-def _episode_limit(env: EnvBase, task: Any) -> int | None:
-    from c3f.envs.matrix_games import MatrixGameEnv
-
-    if isinstance(env, MatrixGameEnv):
-        return 1
-    holders = [
-        getattr(task, "config", None),
-        env,
-        getattr(env, "config", None),
-        getattr(env, "scenario", None),
-    ]
-    for holder in holders:
-        for name in ("max_steps", "episode_limit"):
-            value = getattr(holder, name, None)
-            if _is_int(value) and value >= 1:
-                return int(value)
-    return None
-
-
 def _plain(td: TensorDictBase) -> dict:
     return td.detach().clone().to_dict()
 
@@ -317,18 +275,24 @@ def _atomic_save(obj: Any, path: Path) -> None:
 
 
 class SubTaskTrainer:
-    """One DCG training run on one sub-task, resumable from its checkpoint.
+    """One DCG training run on one sub-task (or jointly on several), resumable from its checkpoint.
 
     Per episode ``e``: ``env.set_seed(episode_seed(seed, e))``, a TorchRL ``Collector``
     (``trajs_per_batch=1, traj_format="padded", reset_at_each_iter=True``) yields the whole episode,
     which is zero-padded to the episode limit ``T`` and stored as one ``[T]`` item (the keys of
-    ``loss.in_keys``, ``("collector", "mask")`` and ``("next", "truncated")``); epsilon anneals by the episode's steps; once ``batch_episodes``
-    episodes are stored, one gradient step on ``[batch_episodes, T]`` (grad-norm clipped); the
-    target updater steps once per episode (a hard copy every ``target_update_episodes`` episodes).
+    ``loss.in_keys``, ``("collector", "mask")`` and ``("next", "truncated")``); epsilon anneals by
+    the episode's steps; once ``batch_episodes`` episodes are stored, one gradient step on
+    ``[batch_episodes, T]`` (grad-norm clipped); the target updater steps once per episode (a hard
+    copy every ``target_update_episodes`` episodes).
+
+    Given a sequence of tasks, one network is trained on all of them (the ``multitask`` ablation of
+    the meta-learner): episode ``e`` is collected on task ``e % len(tasks)`` (one ``Collector`` per
+    task) into the one replay buffer, padded to the longest task's limit. The tasks must share the
+    observation, action and team sizes.
 
     Args:
         task_or_env_factory: a :class:`c3f.envs.Task` or any picklable callable returning an env
-            that follows c3f's env conventions (unbatched).
+            that follows c3f's env conventions (unbatched); or a non-empty list / tuple of them.
         method: the :class:`DCGMethod`.
 
     Keyword Args:
@@ -341,7 +305,11 @@ class SubTaskTrainer:
             init, e.g. the meta policy for meta-testing.
         episode_limit: the episode length bound ``T``: episodes are truncated there (torchrl's
             ``StepCounter``) and padded to it in the buffer (default: the task config's / env's
-            ``max_steps`` or ``episode_limit``; 1 for the matrix games).
+            ``max_steps`` or ``episode_limit``; 1 for the matrix games; with several tasks the
+            bound of each and the padding to the largest).
+        on_episode: called after every episode as ``on_episode(episode, metrics)`` (the 0-based
+            episode index and its :attr:`RunResult.episode_metrics` row), e.g. to drive a progress
+            bar; after a resume the first call comes for the first episode trained.
 
     Examples:
         >>> from c3f.envs import make_task
@@ -363,28 +331,41 @@ class SubTaskTrainer:
         checkpoint_every: int = 10,
         init_params: TensorDictBase | Mapping | None = None,
         episode_limit: int | None = None,
+        on_episode: Callable[[int, dict[str, float]], None] | None = None,
     ) -> None:
-        factory = getattr(task_or_env_factory, "make_env", task_or_env_factory)
-        _check("task_or_env_factory", task_or_env_factory, callable(factory), "a Task or an env factory")
-        _check("method", method, hasattr(method, "build") and hasattr(method, "config"), "a DCGMethod")
-        _check("episodes", episodes, _is_int(episodes) and episodes >= 0, "an int >= 0")
-        _check("seed", seed, _is_int(seed) and seed >= 0, "an int >= 0")
-        _check(
+        tasks = (
+            tuple(task_or_env_factory)
+            if isinstance(task_or_env_factory, (list, tuple))
+            else (task_or_env_factory,)
+        )
+        factories = tuple(getattr(task, "make_env", task) for task in tasks)
+        check(
+            "task_or_env_factory",
+            task_or_env_factory,
+            len(tasks) > 0 and all(callable(f) for f in factories),
+            "a Task or an env factory, or a non-empty list of them",
+        )
+        check("on_episode", on_episode, on_episode is None or callable(on_episode), "None or a callable")
+        check("method", method, hasattr(method, "build") and hasattr(method, "config"), "a DCGMethod")
+        check("episodes", episodes, is_int(episodes) and episodes >= 0, "an int >= 0")
+        check("seed", seed, is_int(seed) and seed >= 0, "an int >= 0")
+        check(
             "checkpoint_every",
             checkpoint_every,
-            _is_int(checkpoint_every) and checkpoint_every >= 1,
+            is_int(checkpoint_every) and checkpoint_every >= 1,
             "an int >= 1",
         )
-        _check(
+        check(
             "episode_limit",
             episode_limit,
-            episode_limit is None or (_is_int(episode_limit) and episode_limit >= 1),
+            episode_limit is None or (is_int(episode_limit) and episode_limit >= 1),
             "None or an int >= 1",
         )
         if init_params is not None and not isinstance(init_params, (TensorDictBase, Mapping)):
             raise ValueError(f"init_params is a {type(init_params).__name__}; expected a TensorDict or None")
-        self.task = task_or_env_factory
-        self._factory = factory
+        self.tasks = tasks
+        self._factories = factories
+        self.on_episode = on_episode
         self.method = method
         self.config: DCGConfig = method.config
         self.episodes, self.seed = int(episodes), int(seed)
@@ -443,39 +424,31 @@ class SubTaskTrainer:
     def _run(self) -> RunResult:
         cfg = self.config
         torch.manual_seed(self.seed)
-        env = self._factory()
-        limit = self.episode_limit or _episode_limit(env, self.task)
-        if limit is None:
-            raise ValueError(
-                "episode_limit=None and the env/task has no max_steps/episode_limit; pass episode_limit"
-            )
-        parts = self.method.build(env)
+        envs = [factory() for factory in self._factories]
+        limits = []
+        for i, env in enumerate(envs):
+            limit = self.episode_limit or episode_limit(env, self.tasks[i])
+            if limit is None:
+                raise ValueError(
+                    f"episode_limit=None and task {i} has no max_steps/episode_limit; pass episode_limit"
+                )
+            limits.append(limit)
+        sizes = [env_sizes(env) for env in envs]
+        if any(s != sizes[0] for s in sizes):
+            raise ValueError(f"the tasks have different (F, A, N, action mask) sizes {sizes}; expected one")
+        parts = self.method.build(envs[0])
         loss, actor = parts.loss, parts.actor
         if self.init_params is not None:
             init = TensorDict(self.init_params) if isinstance(self.init_params, Mapping) else self.init_params
             loss.value_network_params.data.update_(init.detach())
             loss.target_value_network_params.data.update_(init.detach())
-        n_agents = _env_sizes(env)[2]
-        # StepCounter truncates at the limit (a no-op where the env truncates there itself), so every
-        # episode fits one collector poll of `limit` frames.
-        env = env.append_transform(actor.env_transforms(n_agents)).append_transform(
-            StepCounter(max_steps=limit)
-        )
+        pad_to = max(limits)
         buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_episodes),
             sampler=_SubsetSampler(),
             batch_size=cfg.batch_episodes,
         )
-        collector = Collector(
-            env,
-            actor,
-            frames_per_batch=limit,
-            total_frames=-1,
-            reset_at_each_iter=True,
-            trajs_per_batch=1,
-            traj_format="padded",
-            auto_register_policy_transforms=False,
-        )
+        collectors = [self._collector(env, actor, limit) for env, limit in zip(envs, limits, strict=True)]
         # The RNG stream of training starts here, after whatever the construction consumed.
         torch.manual_seed(self.seed)
         start, metrics = 0, []
@@ -483,25 +456,28 @@ class SubTaskTrainer:
             state = torch.load(self.checkpoint_path, weights_only=True)
             start, metrics = self._restore(state, parts, buffer)
         try:
-            batches = iter(collector)
+            batches = [iter(collector) for collector in collectors]
             for episode in range(start, self.episodes):
                 tic = time.perf_counter()
+                task = episode % len(collectors)
                 epsilon = float(actor.egreedy.eps)
-                collector.env.set_seed(episode_seed(self.seed, episode), static_seed=True)
-                data = next(batches)[0]  # [T_e]: one whole episode
+                collectors[task].env.set_seed(episode_seed(self.seed, episode), static_seed=True)
+                data = next(batches[task])[0]  # [T_e]: one whole episode
                 length = data.shape[0]
-                if length > limit:
-                    raise RuntimeError(f"an episode of {length} steps exceeds episode_limit={limit}")
+                if length > limits[task]:
+                    raise RuntimeError(f"an episode of {length} steps exceeds episode_limit={limits[task]}")
                 actor.step(length)
                 row = {
                     "return": float(data["next", "reward"].sum()),
                     "length": float(length),
                     "epsilon": epsilon,
                 }
+                if len(collectors) > 1:
+                    row["task"] = float(task)
                 # Only what the loss reads (+ mask, truncated): about half of the collected keys.
                 item = data.select(*loss.in_keys, *_EXTRA_KEYS, strict=False)
-                if length < limit:
-                    item = pad(item, [0, limit - length])
+                if length < pad_to:
+                    item = pad(item, [0, pad_to - length])
                 buffer.extend(item.unsqueeze(0))
                 row.update(self._learn(parts, buffer))
                 parts.target_updater.step()
@@ -512,13 +488,35 @@ class SubTaskTrainer:
                     done % self.checkpoint_every == 0 or done == self.episodes
                 ):
                     _atomic_save(self._state(parts, buffer, done, metrics), self.checkpoint_path)
+                if self.on_episode is not None:
+                    self.on_episode(episode, row)
         finally:
-            collector.shutdown()
+            for collector in collectors:
+                collector.shutdown()
         return RunResult(
             params=loss.value_network_params.data.detach().clone(),
             episode_returns=[m["return"] for m in metrics],
             episode_metrics=metrics,
             replay_buffer=buffer,
+        )
+
+    @staticmethod
+    def _collector(env: EnvBase, actor: DCGActor, limit: int) -> Collector:
+        """A collector yielding one whole episode (at most ``limit`` steps) per iteration."""
+        # StepCounter truncates at the limit (a no-op where the env truncates there itself), so every
+        # episode fits one collector poll of `limit` frames.
+        env = env.append_transform(actor.env_transforms(env_sizes(env).n_agents)).append_transform(
+            StepCounter(max_steps=limit)
+        )
+        return Collector(
+            env,
+            actor,
+            frames_per_batch=limit,
+            total_frames=-1,
+            reset_at_each_iter=True,
+            trajs_per_batch=1,
+            traj_format="padded",
+            auto_register_policy_transforms=False,
         )
 
     def _learn(self, parts: Components, buffer) -> dict[str, float]:

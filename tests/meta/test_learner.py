@@ -75,7 +75,8 @@ def test_same_seed_same_meta_params_and_meta_test(mode):
     assert a.meta_test["episode_returns"] == b.meta_test["episode_returns"]
     assert a.meta_test["eval_returns_all"] == b.meta_test["eval_returns_all"]
     assert _equal(a.meta_test["params"], b.meta_test["params"])
-    assert len(a.train_results) == 2 and len(a.meta_test["episode_returns"]) == 4
+    assert len(a.train_results) == (1 if mode == "multitask" else 2)
+    assert len(a.meta_test["episode_returns"]) == 4
     assert a.meta_test["eval_at"] == [0, 2, 4]
 
 

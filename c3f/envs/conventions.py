@@ -1,0 +1,55 @@
+"""What the c3f env conventions (see :mod:`c3f.envs`) let generic code read off any env.
+
+Examples:
+    >>> from c3f.envs import make_task
+    >>> from c3f.envs.conventions import env_sizes, episode_limit
+    >>> task = make_task("matrix", "climbing")
+    >>> env = task.make_env()
+    >>> env_sizes(env)
+    EnvSizes(observation_size=1, n_actions=3, n_agents=2, has_action_mask=True)
+    >>> episode_limit(env, task)
+    1
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any, NamedTuple
+
+from torchrl.envs import EnvBase
+
+__all__ = ["EnvSizes", "env_sizes", "episode_limit"]
+
+
+class EnvSizes(NamedTuple):
+    """The sizes a shared DCG network is built from."""
+
+    observation_size: int  #: F of ``("agents", "observation")`` ``[*B, N, F]``
+    n_actions: int  #: A of the ``Categorical`` ``("agents", "action")``
+    n_agents: int  #: N, the agent slots
+    has_action_mask: bool  #: whether ``("agents", "action_mask")`` is observed
+
+
+def env_sizes(env: EnvBase) -> EnvSizes:
+    """:class:`EnvSizes` from the env's specs."""
+    obs_spec = env.full_observation_spec
+    n_agents, obs_size = obs_spec["agents", "observation"].shape[-2:]
+    n_actions = env.full_action_spec["agents", "action"].space.n
+    has_mask = ("agents", "action_mask") in obs_spec.keys(True)
+    return EnvSizes(int(obs_size), int(n_actions), int(n_agents), has_mask)
+
+
+def episode_limit(env: EnvBase, task: Any = None) -> int | None:
+    """The episode length bound: the first int ``max_steps`` / ``episode_limit`` >= 1 found on the
+    task's config, the env, the env's ``config`` or ``scenario``; None if there is none."""
+    for holder in (
+        getattr(task, "config", None),
+        env,
+        getattr(env, "config", None),
+        getattr(env, "scenario", None),
+    ):
+        for name in ("max_steps", "episode_limit"):
+            value = getattr(holder, name, None)
+            if isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1:
+                return int(value)
+    return None
