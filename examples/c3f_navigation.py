@@ -97,9 +97,11 @@ class Config:
     fine_tune_eps_start: float = 0.3  # meta-test fine-tuning (both methods) starts from this epsilon
     fine_tune_eps_anneal_steps: int = 150  # ... and anneals it to 0.05 over this many env steps
     lr: float = 5e-4  # RMSprop rate of the DCG runs
-    alpha: float = 0.1  # MAML inner rate, eq. (4)
-    beta_utility: float = 0.5  # outer rate of the utility module (and encoder)
-    beta_payoff: float = 0.4  # outer rate of the payoff module ("a little smaller")
+    # Meta-update rates; MAML gradients are norm-clipped at 10 (MetaLearner's max_grad_norm), so
+    # a step of eq. (4) moves theta by at most alpha * 10, one of eq. (5) by beta * 10 per task.
+    alpha: float = 0.01  # MAML inner rate, eq. (4)
+    beta_utility: float = 0.05  # outer rate of the utility module (and encoder)
+    beta_payoff: float = 0.04  # outer rate of the payoff module ("a little smaller")
     bootstrap_resamples: int = 10_000
     outdir: str = "runs/c3f_navigation"
     threads: int = 1  # torch intra-op threads per process; tiny networks run fastest on one

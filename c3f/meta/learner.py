@@ -52,7 +52,7 @@ from c3f.meta.training import DCGMethod, RunResult, SubTaskTrainer, derive_seed,
 __all__ = ["MetaLearner", "MetaResult"]
 
 # Phase ids for the derived seeds: distinct streams for every phase and task.
-_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT = range(6)
+_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT, _INIT = range(7)
 # DCGConfig fields that shape the network: the fine-tuning method must agree on them.
 _NETWORK_FIELDS = ("hidden_size", "rank", "last_action", "graph")
 
@@ -124,6 +124,11 @@ class MetaResult:
 
 class MetaLearner:
     """Meta-training, meta-update and meta-testing of a method (DCG) over a task sequence.
+
+    **Common initialisation.** Every meta-training run starts from one random ``theta_0`` (built
+    by ``method`` under the seed ``(seed, INIT)``), as MAML's tasks all adapt from one ``theta_m``:
+    runs from different random inits could not be averaged (their hidden units are arbitrarily
+    permuted relative to each other), runs from one init can.
 
     **Initial meta policy.** The paper integrates the trained sub-task policies into the meta
     policy but an initial ``theta_m`` for eqs. (4)-(5) must be chosen: here it is the element-wise
@@ -354,10 +359,17 @@ class MetaLearner:
             return SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
 
     # -- phase 1 ----------------------------------------------------------------------------------
+    def initial_params(self) -> TensorDict:
+        """``theta_0``, the random init every meta-training run starts from (fixed by the seed)."""
+        with _seeded(derive_seed(self.seed, _INIT)):
+            loss = self.method.build(_make_env(self.train_tasks[0])).loss
+        return loss.value_network_params.data.detach().clone()
+
     def meta_train(self) -> list[RunResult]:
         """The sub-task policies: one independent DCG run of ``meta_train_episodes`` per
-        meta-training sub-task (in ``workers`` processes if more than one); for ``multitask`` one
-        joint run on all of them (a one-element list)."""
+        meta-training sub-task from :meth:`initial_params` (in ``workers`` processes if more than
+        one); for ``multitask`` one joint run on all of them (a one-element list)."""
+        init = self.initial_params()
         if self.mode is MetaMode.MULTITASK:
             tasks = list(self.train_tasks)
             kwargs = self._trainer_kwargs(
@@ -365,6 +377,7 @@ class MetaLearner:
                 self.meta_train_episodes * len(tasks),
                 derive_seed(self.seed, _JOINT),
                 self._path("meta_train_joint"),
+                init,
             )
             result = self._train(f"meta-train jointly on {len(tasks)} tasks", **kwargs)
             self._log("meta_train", "joint/return", result.episode_returns)
@@ -376,7 +389,7 @@ class MetaLearner:
                 if path is None and self.workers > 1:
                     path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"meta_train_{i}.pt"
                 seed = derive_seed(self.seed, _META_TRAIN, i)
-                jobs.append(self._trainer_kwargs(task, self.meta_train_episodes, seed, path))
+                jobs.append(self._trainer_kwargs(task, self.meta_train_episodes, seed, path, init))
             if self.workers > 1 and len(jobs) > 1:
                 self._train_in_workers(jobs)
             results = []
