@@ -80,15 +80,22 @@ def test_same_seed_same_meta_params_and_meta_test(mode):
     assert a.meta_test["eval_at"] == [0, 2, 4]
 
 
-def test_sub_task_runs_are_independent_and_seeded_by_index():
+def test_sub_task_runs_are_independent_seeded_by_index_and_start_from_one_init():
     learner = _learner(_matrix2())
     results = learner.meta_train()
+    init = learner.initial_params()
+    assert _equal(init, learner.initial_params())  # fixed by the seed
     for i, result in enumerate(results):
         alone = SubTaskTrainer(
-            learner.train_tasks[i], learner.method, episodes=6, seed=derive_seed(3, 0, i)
+            learner.train_tasks[i], learner.method, episodes=6, seed=derive_seed(3, 0, i), init_params=init
         ).run()
         assert _equal(result.params, alone.params)
     assert not _equal(results[0].params, results[1].params)
+    # Not the per-run random init of the runs' own seeds: all of them began at `init`.
+    own_init = SubTaskTrainer(
+        learner.train_tasks[0], learner.method, episodes=6, seed=derive_seed(3, 0, 0)
+    ).run()
+    assert not _equal(results[0].params, own_init.params)
 
 
 def test_maml_moves_away_from_the_mean_and_seed_matters():
