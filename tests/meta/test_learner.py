@@ -135,6 +135,36 @@ def test_maml_batches_larger_than_the_buffer_are_refused():
         learner.meta_update(results)
 
 
+def test_multitask_trains_one_network_jointly_on_all_sub_tasks_and_keeps_it():
+    learner = _learner(_matrix2(), mode="multitask")
+    (joint,) = learner.meta_train()
+    assert [m["task"] for m in joint.episode_metrics] == [0.0, 1.0] * 6  # 2 tasks x 6 episodes
+    alone = SubTaskTrainer(
+        list(learner.train_tasks),
+        learner.method,
+        episodes=12,
+        seed=derive_seed(3, 5),
+        init_params=learner.initial_params(),
+    ).run()
+    assert _equal(joint.params, alone.params)
+    assert _equal(learner.meta_update([joint]), joint.params)  # no meta-update
+
+
+@pytest.mark.parametrize("use_workdir", [True, False])
+def test_meta_training_in_worker_processes_equals_in_process(tmp_path, use_workdir):
+    here = _learner(_matrix2()).meta_train()
+    workdir = tmp_path if use_workdir else None
+    there = _learner(_matrix2(), workers=2, workdir=workdir).meta_train()
+    assert len(there) == 2
+    for a, b in zip(here, there, strict=True):
+        assert _equal(a.params, b.params)
+        assert a.episode_returns == b.episode_returns
+        assert len(a.replay_buffer) == len(b.replay_buffer)
+        assert (a.replay_buffer[:] == b.replay_buffer[:]).all()
+    if use_workdir:
+        assert (tmp_path / "checkpoints" / "meta_train_1.pt").exists()
+
+
 # -- meta-testing -----------------------------------------------------------------------------------
 def test_meta_test_loads_the_meta_params():
     learner = _learner(meta_test_episodes=1, eval_every=1)  # 1 episode < batch_episodes: no learning
@@ -164,6 +194,64 @@ def test_evaluation_is_greedy_repeatable_and_leaves_the_rng_alone():
     first = learner.evaluate(params)
     assert torch.equal(torch.random.get_rng_state(), state)
     assert first == learner.evaluate(params) and len(first) == 3
+
+
+def test_fine_tune_method_drives_the_meta_test_of_both_protocols():
+    fine = _method(eps_start=0.25)
+    learner = _learner(_matrix2(), fine_tune_method=fine)
+    meta = learner.meta_update(learner.meta_train())
+    out = learner.meta_test(meta)
+    assert out["episode_metrics"][0]["epsilon"] == 0.25  # not the training runs' 1.0
+    tuned = SubTaskTrainer(
+        learner.test_task, fine, episodes=4, seed=derive_seed(3, 2), init_params=meta
+    ).run()
+    assert _equal(out["params"], tuned.params)
+    transfer = learner.sequential_transfer()
+    assert transfer["train_results"][0].episode_metrics[0]["epsilon"] == 1.0
+    assert transfer["test"]["episode_metrics"][0]["epsilon"] == 0.25
+    with pytest.raises(ValueError, match="fine_tune_method.config.hidden_size=16; expected method.config"):
+        _learner(fine_tune_method=_method(hidden_size=16))
+
+
+def test_meta_test_keeps_the_evaluated_parameters():
+    learner = _learner(meta_test_episodes=5, eval_every=2)
+    meta = learner.meta_update(learner.meta_train())
+    out = learner.meta_test(meta)
+    assert out["eval_at"] == [0, 2, 4, 5] and len(out["eval_params"]) == 4
+    assert _equal(out["eval_params"][0], meta) and _equal(out["eval_params"][-1], out["params"])
+    for params, returns in zip(out["eval_params"], out["eval_returns_all"], strict=True):
+        assert learner.evaluate(params) == returns
+    after_two = SubTaskTrainer(
+        learner.test_task, learner.method, episodes=2, seed=derive_seed(3, 2), init_params=meta
+    ).run()
+    assert _equal(out["eval_params"][1], after_two.params)
+
+
+def test_progress_bars_name_every_phase(capsys):
+    _learner(_matrix2(), progress=True).run()
+    err = capsys.readouterr().err
+    for desc in (
+        "meta-train 1/2 climbing",
+        "meta-train 2/2 climbing",
+        "meta-update (fomaml)",
+        "meta-test climbing",
+    ):
+        assert desc in err, desc
+    assert "return=" in err and "eps=" in err and "loss=" in err
+    _learner(_matrix2(), progress=False).run()
+    assert capsys.readouterr().err == ""
+
+
+def test_wandb_logs_offline_into_the_workdir(tmp_path, monkeypatch):
+    # torchrl's WandbLogger sets WANDB_MODE; monkeypatch restores the environment afterwards.
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    learner = _learner(wandb=True, workdir=tmp_path)
+    learner.run()
+    learner.sequential_transfer()
+    runs = sorted((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 2  # one for C3F, one for the baseline
+    assert all(list(run.glob("*.wandb")) for run in runs)
 
 
 def test_navigation_sequence_runs_and_logs_csv(tmp_path):
@@ -224,6 +312,11 @@ def test_sequential_transfer_chains_the_runs():
         ({"support_batch_episodes": 0}, "support_batch_episodes=0"),
         ({"seed": -2}, "seed=-2"),
         ({"rates": 0.1}, "rates=0.1"),
+        ({"workers": 0}, "workers=0"),
+        ({"max_grad_norm": 0.0}, "max_grad_norm=0.0"),
+        ({"progress": "yes"}, "progress='yes'"),
+        ({"wandb": 1}, "wandb=1"),
+        ({"fine_tune_method": 3}, "fine_tune_method=3"),
     ],
 )
 def test_bad_arguments(changes, match):

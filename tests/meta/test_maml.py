@@ -120,6 +120,66 @@ def test_second_order_meta_gradient_matches_central_finite_differences(gamma, in
         assert analytic == pytest.approx(finite_difference, rel=1e-5, abs=1e-8), (key, index)
 
 
+def _clipped_grads(loss, params, batch, target_params, clip):
+    """d L(batch) / d params as a list, rescaled to global norm <= clip as clip_grad_norm_ does, and the norm."""
+    keys = list(params.keys(True, True))
+    leaves = [params.get(k).detach().requires_grad_(True) for k in keys]
+    value = loss.functional_loss(batch, TensorDict(dict(zip(keys, leaves, strict=True)), []), target_params)
+    grads = torch.autograd.grad(value["loss"], leaves)
+    norm = math.sqrt(sum(float(g.pow(2).sum()) for g in grads))
+    return [g * min(1.0, clip / (norm + 1e-6)) for g in grads], norm
+
+
+def test_clipped_second_order_meta_gradient_matches_finite_differences_of_the_clipped_step():
+    # One task, so the meta-gradient is clip(dJ/dtheta) for J(theta) = L_query(theta - alpha * clip(grad L_support)).
+    loss = _loss(gamma=0.0, state_size=S)
+    theta = _plain(loss.value_network_params)
+    (task,) = _tasks(k=1)
+    alpha, clip, eps = 0.5, 0.05, 1e-6
+    keys = list(theta.keys(True, True))
+
+    def objective(params):
+        step, _ = _clipped_grads(loss, params, task.support, task.target_params, clip)
+        adapted = TensorDict({k: params.get(k) - alpha * g for k, g in zip(keys, step, strict=True)}, [])
+        with torch.no_grad():
+            return loss.functional_loss(task.query, adapted, task.target_params)["loss"].item()
+
+    _, inner_norm = _clipped_grads(loss, theta, task.support, task.target_params, clip)
+    assert inner_norm > clip  # the inner clip binds
+    finite_difference = {}
+    for key in keys:
+        flat = torch.zeros(theta.get(key).numel(), dtype=torch.float64)
+        for index in range(flat.numel()):
+            values = []
+            for sign in (1.0, -1.0):
+                shifted = theta.clone()
+                shifted.get(key).view(-1)[index] += sign * eps
+                values.append(objective(shifted))
+            flat[index] = (values[0] - values[1]) / (2 * eps)
+        finite_difference[key] = flat
+    norm = math.sqrt(sum(float(g.pow(2).sum()) for g in finite_difference.values()))
+    assert norm > clip  # the query clip binds too
+    grads = maml_meta_gradient(loss, theta, [task], alpha, max_grad_norm=clip)
+    for key in keys:
+        expected = finite_difference[key] * min(1.0, clip / (norm + 1e-6))
+        torch.testing.assert_close(grads.get(key).view(-1), expected, rtol=1e-4, atol=1e-9)
+    unclipped = maml_meta_gradient(loss, theta, [task], alpha)
+    assert not torch.allclose(grads.get(keys[0]), unclipped.get(keys[0]))
+
+
+def test_max_grad_norm_bounds_every_task_s_contribution():
+    loss = _loss(gamma=0.0, state_size=S)
+    theta = _plain(loss.value_network_params)
+    tasks = _tasks(k=3)
+    grads = maml_meta_gradient(loss, theta, tasks, 0.5, first_order=True, max_grad_norm=0.01)
+    total = math.sqrt(sum(float(g.pow(2).sum()) for g in grads.values(True, True)))
+    assert 0 < total <= 3 * 0.01 + 1e-9
+    with pytest.raises(ValueError, match="max_grad_norm=0"):
+        maml_meta_gradient(loss, theta, tasks, 0.5, max_grad_norm=0)
+    with pytest.raises(ValueError, match="max_grad_norm=-1"):
+        maml_meta_gradient(loss, theta, tasks, 0.5, max_grad_norm=-1.0)
+
+
 def test_first_order_is_the_query_gradient_at_the_adapted_parameters_and_differs_from_second_order():
     loss = _loss(hidden_size=4)
     theta = _plain(loss.value_network_params)

@@ -101,11 +101,14 @@ def test_bad_trainer_arguments_raise():
         ({"episodes": 1, "seed": 0, "checkpoint_every": 0}, "checkpoint_every"),
         ({"episodes": 1, "seed": 0, "episode_limit": 0}, "episode_limit"),
         ({"episodes": 1, "seed": 0, "init_params": 3}, "init_params"),
+        ({"episodes": 1, "seed": 0, "on_episode": 3}, "on_episode"),
     ]:
         with pytest.raises(ValueError, match=name):
             SubTaskTrainer(task, _method(), **kwargs)
     with pytest.raises(ValueError, match="config"):
         DCGMethod({"hidden_size": 8})
+    with pytest.raises(ValueError, match=r"task_or_env_factory=\[\]; expected a Task or an env factory"):
+        SubTaskTrainer([], _method(), episodes=1, seed=0)
 
 
 def test_build_sizes_from_specs():
@@ -245,6 +248,42 @@ def test_resume_in_process_matches_uninterrupted(tmp_path):
     ).run()
     assert _equal(full.params, resumed.params)
     assert full.episode_returns == resumed.episode_returns
+
+
+def test_on_episode_sees_every_trained_episode_once_also_across_a_resume(tmp_path):
+    calls = []
+    hook = lambda episode, row: calls.append((episode, row["return"]))  # noqa: E731
+    path = tmp_path / "run.pt"
+    SubTaskTrainer(_nav(), _method(), episodes=4, seed=2, checkpoint_path=path, on_episode=hook).run()
+    result = SubTaskTrainer(
+        _nav(), _method(), episodes=7, seed=2, checkpoint_path=path, on_episode=hook
+    ).run()
+    assert [e for e, _ in calls] == list(range(7))
+    assert [r for _, r in calls] == result.episode_returns
+
+
+# -- joint training on several tasks (the multitask ablation) ---------------------------------------
+def test_joint_training_alternates_the_tasks_into_one_buffer_padded_to_the_longest():
+    tasks = [_nav(4, "I"), _nav(6, "II")]
+    method = _Recording(DCGConfig(**TINY))
+    result = SubTaskTrainer(tasks, method, episodes=5, seed=1).run()
+    assert [m["task"] for m in result.episode_metrics] == [0.0, 1.0, 0.0, 1.0, 0.0]
+    assert [m["length"] for m in result.episode_metrics] == [4.0, 6.0, 4.0, 6.0, 4.0]
+    assert len(result.replay_buffer) == 5
+    stored = result.replay_buffer[:]
+    assert stored.batch_size == (5, 6)  # padded to task II's limit
+    assert stored["collector", "mask"].sum(-1).tolist() == [4, 6, 4, 6, 4]
+    again = SubTaskTrainer(tasks, _method(), episodes=5, seed=1).run()
+    assert _equal(result.params, again.params)
+    # one task in a list is the plain single-task run
+    single = SubTaskTrainer(_nav(4, "I"), _method(), episodes=3, seed=1).run()
+    listed = SubTaskTrainer([_nav(4, "I")], _method(), episodes=3, seed=1).run()
+    assert _equal(single.params, listed.params) and single.episode_returns == listed.episode_returns
+
+
+def test_joint_training_refuses_tasks_of_different_sizes():
+    with pytest.raises(ValueError, match="different .* sizes"):
+        SubTaskTrainer([_nav(4), make_task("matrix", "climbing")], _method(), episodes=1, seed=0).run()
 
 
 _SCRIPT = textwrap.dedent(
