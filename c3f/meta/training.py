@@ -72,6 +72,12 @@ class DCGConfig:
         target_update_episodes: hard copy of the online into the target parameters every this many
             collected episodes.
         eps_start, eps_end, eps_anneal_steps: linear epsilon schedule over env steps.
+        reward_scale, reward_loc: the learning signal is ``reward * reward_scale + reward_loc``
+            (as torchrl's ``RewardScaling``), applied to the rewards stored for the loss; the
+            recorded returns stay the env's. With fixed-length episodes a constant ``reward_loc``
+            does not change the optimal policy; it removes a reward offset that no action can
+            change (e.g. eq. (6)'s ``R_0 / N_max`` per step), which the Q-values would otherwise
+            have to learn first.
         use_adjacency: dynamic coordination graph: switch edges off with ``("agents", "adjacency")``
             in the actor's max-plus and in the loss.
         graph: coordination graph topology over the team: one of ``"full"``, ``"cycle"``, ``"line"``,
@@ -104,6 +110,8 @@ class DCGConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_anneal_steps: int = 50_000
+    reward_scale: float = 1.0
+    reward_loc: float = 0.0
     use_adjacency: bool = False
     graph: str = "full"
     max_plus_iterations: int = 8
@@ -124,6 +132,9 @@ class DCGConfig:
         for name in ("lr", "optim_eps", "grad_clip"):
             value = getattr(self, name)
             check(name, value, is_real(value) and value > 0, "a finite float > 0")
+        for name in ("reward_scale", "reward_loc"):
+            value = getattr(self, name)
+            check(name, value, is_real(value), "a finite float")
         for name in ("optim_alpha", "gamma", "eps_start", "eps_end"):
             value = getattr(self, name)
             check(name, value, is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
@@ -443,6 +454,9 @@ class SubTaskTrainer:
             loss.value_network_params.data.update_(init.detach())
             loss.target_value_network_params.data.update_(init.detach())
         pad_to = max(limits)
+        hidden_key = parts.value_network.encoder.hidden_key
+        hidden_key = (hidden_key,) if isinstance(hidden_key, str) else tuple(hidden_key)
+        recomputed = (hidden_key, ("next", *hidden_key))
         buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(cfg.buffer_episodes),
             sampler=_SubsetSampler(),
@@ -475,7 +489,12 @@ class SubTaskTrainer:
                 if len(collectors) > 1:
                     row["task"] = float(task)
                 # Only what the loss reads (+ mask, truncated): about half of the collected keys.
-                item = data.select(*loss.in_keys, *_EXTRA_KEYS, strict=False)
+                # The recurrent states are left out too: every item starts at a reset (is_init at
+                # t = 0), from which the loss's encoder recomputes them.
+                item = data.select(*loss.in_keys, *_EXTRA_KEYS, strict=False).exclude(*recomputed)
+                if cfg.reward_scale != 1.0 or cfg.reward_loc != 0.0:
+                    reward = item.get(("next", "reward"))
+                    item.set(("next", "reward"), reward * cfg.reward_scale + cfg.reward_loc)
                 if length < pad_to:
                     item = pad(item, [0, pad_to - length])
                 buffer.extend(item.unsqueeze(0))
