@@ -70,6 +70,8 @@ class _Recording(DCGMethod):
         ("eps_end", 2.0),
         ("eps_anneal_steps", 0),
         ("graph", "ring"),
+        ("reward_scale", float("inf")),
+        ("reward_loc", "1"),
         ("last_action", 1),
         ("use_adjacency", "yes"),
     ],
@@ -248,6 +250,23 @@ def test_resume_in_process_matches_uninterrupted(tmp_path):
     ).run()
     assert _equal(full.params, resumed.params)
     assert full.episode_returns == resumed.episode_returns
+
+
+def test_reward_scaling_changes_the_learning_signal_not_the_recorded_returns():
+    raw = SubTaskTrainer(_nav(), _method(), episodes=2, seed=4).run()
+    scaled = SubTaskTrainer(_nav(), _method(reward_scale=0.5, reward_loc=-1.0), episodes=2, seed=4).run()
+    # Before the first update (batch_episodes=2) both runs act alike: same episodes, same returns.
+    assert scaled.episode_returns == raw.episode_returns
+    r_raw, r_scaled = raw.replay_buffer[:]["next", "reward"], scaled.replay_buffer[:]["next", "reward"]
+    torch.testing.assert_close(r_scaled, r_raw * 0.5 - 1.0)
+    assert float(r_raw.sum()) == pytest.approx(sum(raw.episode_returns), rel=1e-5)
+
+
+def test_the_buffer_keeps_no_recurrent_state_the_loss_recomputes_it():
+    result = SubTaskTrainer(_nav(), _method(), episodes=2, seed=0).run()
+    keys = set(result.replay_buffer[:].keys(True, True))
+    assert ("agents", "rnn_hidden") not in keys and ("next", "agents", "rnn_hidden") not in keys
+    assert ("agents", "observation") in keys and ("next", "agents", "observation") in keys
 
 
 def test_on_episode_sees_every_trained_episode_once_also_across_a_resume(tmp_path):
