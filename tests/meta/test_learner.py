@@ -272,6 +272,28 @@ def test_navigation_sequence_runs_and_logs_csv(tmp_path):
     assert (tmp_path / "checkpoints" / "meta_train_1.pt").exists()
 
 
+def test_skirmish_sequence_runs_through_the_same_protocol():
+    # Another env family, with action masks and unit types changing across sub-tasks.
+    seq = task_sequence("skirmish", "symmetric:2s3z_vs_2s3z")
+
+    def cut(task):
+        return dataclasses.replace(task, config=dataclasses.replace(task.config, episode_limit=8))
+
+    seq = TaskSequence(seq.family, seq.key, tuple(cut(t) for t in seq.train_tasks), cut(seq.test_task))
+    learner = _learner(
+        seq,
+        meta_train_episodes=2,
+        meta_test_episodes=2,
+        eval_every=2,
+        eval_episodes=1,
+        method=_method(batch_episodes=1, buffer_episodes=4),
+    )
+    result = learner.run()
+    assert len(result.train_results) == 2 and len(result.meta_test["episode_returns"]) == 2
+    assert all(m["length"] <= 8 for m in result.meta_test["episode_metrics"])
+    assert not _equal(result.meta_test["params"], result.meta_params)  # fine-tuning trained
+
+
 def test_rerun_with_workdir_resumes_to_the_same_result(tmp_path):
     first = _learner(workdir=tmp_path).run()
     again = _learner(workdir=tmp_path).run()  # every phase loads its finished checkpoint
