@@ -332,7 +332,9 @@ def plot_learning_curve(cfg: Config, results: list[dict], path: Path) -> None:
         ax.fill_between(episodes, lo, hi, alpha=0.25)
     ax.set_xlabel("meta-test episode")
     ax.set_ylabel("training return")
-    ax.set_title(f"Navigation sequence {cfg.sequence}: mean over {len(results)} seed(s), 95% bootstrap CI")
+    ax.set_title(
+        f"Navigation sequence {cfg.sequence}: mean over {len(results)} seed(s), 95% bootstrap CI", fontsize=10
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path)
@@ -358,7 +360,7 @@ def plot_c3f_rollout(cfg: Config, result: dict, seed: int, path: Path) -> None:
         rollout = env.rollout(limit, parts.actor, break_when_any_done=True)
     env.close()
     title = (
-        f"C3F ({cfg.mode}), task {task.name}, seed {seed}: greedy rollout after meta-test episode "
+        f"C3F ({cfg.mode}), task {task.name}, seed {seed}\ngreedy rollout after meta-test episode "
         f"{episode}, return {float(rollout['next', 'reward'].sum()):.2f}"
     )
     plot_rollout(rollout, task.config, title=title, path=path)
