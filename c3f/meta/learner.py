@@ -33,7 +33,7 @@ import multiprocessing
 import os
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,7 +47,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from c3f.envs.conventions import env_sizes, episode_limit
 from c3f.meta._checks import is_int, is_real, positive_int
 from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
-from c3f.meta.training import DCGMethod, RunResult, SubTaskTrainer, derive_seed, episode_seed
+from c3f.meta.training import DCGMethod, RunResult, SubTaskTrainer, atomic_save, derive_seed, episode_seed
 
 __all__ = ["MetaLearner", "MetaResult"]
 
@@ -248,7 +248,7 @@ class MetaLearner:
                     f"fine_tune_method.config.{name}={mine!r}; expected method.config.{name}={theirs!r} "
                     "(the fine-tuned network loads the meta policy)"
                 )
-        if progress not in (None, True, False):
+        if progress is not None and not isinstance(progress, bool):
             raise ValueError(f"progress={progress!r}; expected None, True or False")
         if not isinstance(wandb, bool):
             raise ValueError(f"wandb={wandb!r}; expected a bool")
@@ -362,7 +362,9 @@ class MetaLearner:
     def initial_params(self) -> TensorDict:
         """``theta_0``, the random init every meta-training run starts from (fixed by the seed)."""
         with _seeded(derive_seed(self.seed, _INIT)):
-            loss = self.method.build(_make_env(self.train_tasks[0])).loss
+            env = _make_env(self.train_tasks[0])
+            loss = self.method.build(env).loss
+            env.close()
         return loss.value_network_params.data.detach().clone()
 
     def meta_train(self) -> list[RunResult]:
@@ -411,8 +413,8 @@ class MetaLearner:
             ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
         ):
             futures = [pool.submit(_train_in_worker, kwargs, threads) for kwargs in jobs]
-            for future in futures:
-                future.result()
+            for future in as_completed(futures):
+                future.result()  # a worker's exception surfaces here, as soon as it happens
                 bar.update(1)
 
     # -- phase 2 ----------------------------------------------------------------------------------
@@ -492,21 +494,36 @@ class MetaLearner:
         seed = derive_seed(self.seed, _TEST)  # the same for C3F and the transfer baseline
         stops = list(range(self.eval_every, self.meta_test_episodes, self.eval_every))
         stops.append(self.meta_test_episodes)
-        eval_at, eval_returns, eval_params = [0], [self.evaluate(init)], [init.detach().clone()]
         with contextlib.ExitStack() as stack:
             path = self._path(name)
             if path is None:
                 path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
-            bar = stack.enter_context(
-                self._bar(f"{name.replace('_', '-')} {_task_name(self.test_task)}", stops[-1])
-            )
+            # The evaluations so far, saved after each one: a rerun or a resumed run skips them
+            # (their parameters are gone from the run's checkpoint, which only holds the latest).
+            evals_path = path.with_name(f"{name}_evals.pt")
+            evals = {"eval_at": [], "eval_returns_all": [], "eval_params": []}
+            if evals_path.exists():
+                evals = torch.load(evals_path, weights_only=True)
+            if not evals["eval_at"]:
+                self._record_eval(evals, 0, init, evals_path)
+            desc = f"{name.replace('_', '-')} {_task_name(self.test_task)}"
+            bar = stack.enter_context(self._bar(desc, stops[-1]))
+            result = None
             for stop in stops:
+                if stop in evals["eval_at"]:
+                    continue
                 kwargs = self._trainer_kwargs(self.test_task, stop, seed, path, init, self.fine_tune_method)
                 result = SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
-                eval_at.append(stop)
-                eval_returns.append(self.evaluate(result.params))
-                eval_params.append(result.params)
-                bar.set_postfix_str(f"greedy return {np.mean(eval_returns[-1]):.2f}", refresh=False)
+                self._record_eval(evals, stop, result.params, evals_path)
+                bar.set_postfix_str(
+                    f"greedy return {np.mean(evals['eval_returns_all'][-1]):.2f}", refresh=False
+                )
+            if result is None:  # every stop was evaluated before: load the finished run
+                kwargs = self._trainer_kwargs(
+                    self.test_task, stops[-1], seed, path, init, self.fine_tune_method
+                )
+                result = SubTaskTrainer(**kwargs).run()
+        eval_at, eval_returns = list(evals["eval_at"]), [list(r) for r in evals["eval_returns_all"]]
         self._log(name, "return", result.episode_returns)
         self._log(name, "eval_return", [float(np.mean(r)) for r in eval_returns], eval_at)
         return {
@@ -516,8 +533,15 @@ class MetaLearner:
             "eval_at": eval_at,
             "eval_returns": [float(np.mean(r)) for r in eval_returns],
             "eval_returns_all": eval_returns,
-            "eval_params": eval_params,
+            "eval_params": [TensorDict(p) for p in evals["eval_params"]],
         }
+
+    def _record_eval(self, evals: dict, episode: int, params: TensorDictBase, path: Path) -> None:
+        """Evaluates ``params`` after ``episode`` fine-tuning episodes and saves all evaluations."""
+        evals["eval_at"].append(episode)
+        evals["eval_returns_all"].append(self.evaluate(params))
+        evals["eval_params"].append(params.detach().clone().to_dict())
+        atomic_save(evals, path)
 
     def meta_test(self, meta_params: TensorDictBase) -> dict[str, Any]:
         """Fine-tunes ``meta_params`` on the test task for ``meta_test_episodes``.

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -74,10 +74,11 @@ class DCGConfig:
         eps_start, eps_end, eps_anneal_steps: linear epsilon schedule over env steps.
         reward_scale, reward_loc: the learning signal is ``reward * reward_scale + reward_loc``
             (as torchrl's ``RewardScaling``), applied to the rewards stored for the loss; the
-            recorded returns stay the env's. With fixed-length episodes a constant ``reward_loc``
-            does not change the optimal policy; it removes a reward offset that no action can
-            change (e.g. eq. (6)'s ``R_0 / N_max`` per step), which the Q-values would otherwise
-            have to learn first.
+            recorded returns stay the env's. Where no action can end an episode early (fixed-length
+            episodes; not so with the navigation env's ``crash_on_collision``) a constant
+            ``reward_loc`` does not change the optimal policy; it removes a reward offset that no
+            action can change (e.g. eq. (6)'s ``R_0 / N_max`` per step), which the Q-values would
+            otherwise have to learn first.
         use_adjacency: dynamic coordination graph: switch edges off with ``("agents", "adjacency")``
             in the actor's max-plus and in the loss.
         graph: coordination graph topology over the team: one of ``"full"``, ``"cycle"``, ``"line"``,
@@ -132,9 +133,13 @@ class DCGConfig:
         for name in ("lr", "optim_eps", "grad_clip"):
             value = getattr(self, name)
             check(name, value, is_real(value) and value > 0, "a finite float > 0")
-        for name in ("reward_scale", "reward_loc"):
-            value = getattr(self, name)
-            check(name, value, is_real(value), "a finite float")
+        check(
+            "reward_scale",
+            self.reward_scale,
+            is_real(self.reward_scale) and self.reward_scale > 0,
+            "a finite float > 0",
+        )
+        check("reward_loc", self.reward_loc, is_real(self.reward_loc), "a finite float")
         for name in ("optim_alpha", "gamma", "eps_start", "eps_end"):
             value = getattr(self, name)
             check(name, value, is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
@@ -276,7 +281,8 @@ def _plain(td: TensorDictBase) -> dict:
     return td.detach().clone().to_dict()
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
+def atomic_save(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, fsync, then rename: a kill leaves the old file or the new one."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         torch.save(obj, f)
@@ -333,7 +339,7 @@ class SubTaskTrainer:
 
     def __init__(
         self,
-        task_or_env_factory: Callable[[], EnvBase],
+        task_or_env_factory: Callable[[], EnvBase] | Sequence[Callable[[], EnvBase]],
         method: DCGMethod,
         *,
         episodes: int,
@@ -409,6 +415,12 @@ class SubTaskTrainer:
         if state["seed"] != self.seed:
             raise ValueError(
                 f"the checkpoint at {self.checkpoint_path} has seed={state['seed']}; this run has {self.seed}"
+            )
+        if state["episode"] > self.episodes:
+            # Resuming would return the later parameters as if they were those after `episodes`.
+            raise ValueError(
+                f"the checkpoint at {self.checkpoint_path} is at episode {state['episode']}; "
+                f"expected at most episodes={self.episodes}"
             )
         loss = parts.loss
         loss.value_network_params.data.update_(TensorDict(state["params"]))
@@ -506,7 +518,7 @@ class SubTaskTrainer:
                 if self.checkpoint_path is not None and (
                     done % self.checkpoint_every == 0 or done == self.episodes
                 ):
-                    _atomic_save(self._state(parts, buffer, done, metrics), self.checkpoint_path)
+                    atomic_save(self._state(parts, buffer, done, metrics), self.checkpoint_path)
                 if self.on_episode is not None:
                     self.on_episode(episode, row)
         finally:

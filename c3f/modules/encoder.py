@@ -122,9 +122,11 @@ class MultiAgentGRUEncoder(TensorDictModuleBase):
         seq = seq.reshape(shape[0], -1, shape[-1])
         cell = self.cell
         params = [cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh]
-        out, _ = torch.gru(
-            seq, h.reshape(1, -1, h.shape[-1]), params, True, 1, 0.0, self.training, False, False
-        )
+        # cuDNN's GRU has no double backward (second-order MAML): the native kernel on CUDA too.
+        with torch.backends.cudnn.flags(enabled=False):
+            out, _ = torch.gru(
+                seq, h.reshape(1, -1, h.shape[-1]), params, True, 1, 0.0, self.training, False, False
+            )
         return out.reshape(shape[:-1] + (self.hidden_size,)).movedim(0, t_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -299,6 +299,20 @@ def test_rerun_with_workdir_resumes_to_the_same_result(tmp_path):
     again = _learner(workdir=tmp_path).run()  # every phase loads its finished checkpoint
     assert _equal(first.meta_params, again.meta_params)
     assert first.meta_test["episode_returns"] == again.meta_test["episode_returns"]
+    # the evaluations of the rerun are the first run's, not re-evaluations of the final parameters
+    assert first.meta_test["eval_returns_all"] == again.meta_test["eval_returns_all"]
+    for a, b in zip(first.meta_test["eval_params"], again.meta_test["eval_params"], strict=True):
+        assert _equal(a, b)
+    assert not _equal(again.meta_test["eval_params"][1], again.meta_test["params"])
+
+
+def test_a_checkpoint_past_the_requested_episodes_is_refused(tmp_path):
+    path = tmp_path / "run.pt"
+    SubTaskTrainer(make_task("matrix", "climbing"), _method(), episodes=4, seed=1, checkpoint_path=path).run()
+    with pytest.raises(ValueError, match="is at episode 4; expected at most episodes=2"):
+        SubTaskTrainer(
+            make_task("matrix", "climbing"), _method(), episodes=2, seed=1, checkpoint_path=path
+        ).run()
 
 
 # -- the baseline -----------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ import sys
 import textwrap
 import time
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -40,7 +41,10 @@ _SCRIPT = textwrap.dedent(
                           seed=7, workdir=workdir, checkpoint_every=2, **{settings!r})
     result = learner.run()
     torch.save({{"params": result.meta_test["params"].to_dict(),
-                 "returns": result.meta_test["episode_returns"]}}, out)
+                 "returns": result.meta_test["episode_returns"],
+                 "eval_at": result.meta_test["eval_at"],
+                 "eval_returns": result.meta_test["eval_returns_all"],
+                 "eval_params": [p.to_dict() for p in result.meta_test["eval_params"]]}}, out)
     """
 ).format(tiny=TINY, settings=SETTINGS)
 
@@ -50,7 +54,22 @@ def _nav(name):
     return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
 
 
-def test_killed_meta_learner_resumes_bit_identical(tmp_path):
+def _equal(a, b) -> bool:
+    return set(a.keys(True, True)) == set(b.keys(True, True)) and all(
+        torch.equal(a[k], b[k]) for k in a.keys(True, True)
+    )
+
+
+@pytest.mark.parametrize(
+    "kill_when, finished",
+    [
+        # the second sub-task's run has begun; the first one is finished
+        ("meta_train_1.pt", "meta_train_0.pt"),
+        # meta-testing has begun (its first checkpoint, episode 2, is before the evaluation at 4)
+        ("meta_test.pt", "meta_train_1.pt"),
+    ],
+)
+def test_killed_meta_learner_resumes_bit_identical(tmp_path, kill_when, finished):
     script, workdir, out = tmp_path / "run.py", tmp_path / "work", tmp_path / "out.pt"
     script.write_text(_SCRIPT)
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "RL_WARNINGS": "0"}
@@ -60,17 +79,17 @@ def test_killed_meta_learner_resumes_bit_identical(tmp_path):
         return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL)
 
     proc = launch()
-    first = workdir / "checkpoints" / "meta_train_1.pt"  # the second sub-task's run has begun
+    marker = workdir / "checkpoints" / kill_when
     deadline = time.monotonic() + 180
-    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+    while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
     proc.kill()  # SIGKILL, mid-run
     assert proc.wait() == -9, "the run finished before it could be killed"
     assert not out.exists()
-    done_task = workdir / "checkpoints" / "meta_train_0.pt"
+    done_task = workdir / "checkpoints" / finished
     stamp = done_task.stat().st_mtime_ns
     assert launch().wait(timeout=300) == 0
-    # The restart resumed: the finished first sub-task was loaded, not trained (and saved) again.
+    # The restart resumed: the finished run was loaded, not trained (and saved) again.
     assert done_task.stat().st_mtime_ns == stamp
     resumed = torch.load(out, weights_only=True)
 
@@ -83,6 +102,10 @@ def test_killed_meta_learner_resumes_bit_identical(tmp_path):
         **SETTINGS,
     )
     full = learner.run().meta_test
-    params = TensorDict(resumed["params"])
-    assert all(torch.equal(params[k], full["params"][k]) for k in full["params"].keys(True, True))
+    assert _equal(TensorDict(resumed["params"]), full["params"])
     assert resumed["returns"] == full["episode_returns"]
+    # The greedy evaluations are those of the parameters after 0, 4 and 8 episodes, not of later ones.
+    assert resumed["eval_at"] == full["eval_at"] == [0, 4, 8]
+    assert resumed["eval_returns"] == full["eval_returns_all"]
+    for saved, expected in zip(resumed["eval_params"], full["eval_params"], strict=True):
+        assert _equal(TensorDict(saved), expected)
