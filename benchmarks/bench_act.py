@@ -11,7 +11,7 @@ under any learner's collection.
 Rows:
 
 * "random policy, collection": the baseline, s per 100-step episode;
-* "DCG, collection only": the first 31 episodes of a run (no update yet);
+* "DCG, collection only": episodes 2-31 of a run (no update yet; the first is left out as warm-up);
 * "DCG, collection + update": episodes 32 on, one gradient step on [32, 100] each;
 * "DCG, ACT over 200 episodes": ``(31 * collection + 169 * (collection + update)) / 200``, the mean a
   200-episode meta-training run of the paper has.
@@ -74,14 +74,20 @@ def dcg_episode_s(task, episodes: int, seed: int) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=48, help="episodes per run (> 31)")
-    parser.add_argument("--threads", default="1,2", help="torch thread counts to measure")
+    parser.add_argument("--episodes", type=int, default=48, help="episodes per run (>= 33)")
+    parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
     args = parser.parse_args()
     if args.episodes <= WARM_UP + 1:
-        parser.error(f"--episodes {args.episodes}; expected > {WARM_UP + 1} (updates start at episode 32)")
+        parser.error(f"--episodes {args.episodes}; expected >= {WARM_UP + 2} (updates start at episode 32)")
+    try:
+        thread_counts = [int(t) for t in args.threads.split(",")]
+    except ValueError:
+        thread_counts = []
+    if not thread_counts or min(thread_counts) < 1:
+        parser.error(f"--threads {args.threads!r}; expected comma-separated ints >= 1, e.g. 1,2")
     tasks = task_sequence("navigation", 1).train_tasks
     rows = []
-    for threads in [int(t) for t in args.threads.split(",")]:
+    for threads in thread_counts:
         torch.set_num_threads(threads)
         print(machine_description())
         random_s = [random_policy_episode_s(task, 20) for task in tasks]

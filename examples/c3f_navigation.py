@@ -149,6 +149,17 @@ def parse_config(argv: list[str] | None = None) -> Config:
     cfg = dataclasses.replace(base, **given)
     if cfg.sequence not in (1, 2, 3, 4):
         parser.error(f"--sequence {cfg.sequence}; expected 1..4")
+    for name in ("jobs", "workers", "threads", "checkpoint_every", "bootstrap_resamples"):
+        if getattr(cfg, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
+    try:
+        seeds = seed_list(cfg)
+    except ValueError:
+        parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
+    if not seeds or min(seeds) < 0:
+        parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
+    if not 0 <= cfg.fine_tune_eps_start <= 1:
+        parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
     return cfg
 
 

@@ -1,17 +1,36 @@
 """Smoke run of ``examples/c3f_navigation.py`` with tiny settings, in a subprocess, as a user would."""
 
 import csv
+import importlib.util
 import math
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 CELL = re.compile(r"^(-?[\d.]+(?:e[-+]?\d+)?) \[(-?[\d.]+(?:e[-+]?\d+)?), (-?[\d.]+(?:e[-+]?\d+)?)\]$")
+
+
+TINY = [
+    *("--meta-train-episodes", "3", "--meta-test-episodes", "3"),
+    *("--eval-every", "3", "--max-steps", "5", "--hidden-size", "8", "--batch-episodes", "1"),
+    *("--bootstrap-resamples", "200"),
+]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "c3f_navigation.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=ROOT,
+    )
 
 
 def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
@@ -57,3 +76,39 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
         assert path.read_bytes()[:8] == PNG_MAGIC
         with Image.open(path) as image:
             image.verify()
+
+
+def test_seeds_in_parallel_jobs_give_the_same_table(tmp_path):
+    tables = []
+    for jobs in ("1", "2"):
+        result = _run(*TINY, "--seeds", "0,1", "--jobs", jobs, "--outdir", str(tmp_path / jobs))
+        assert result.returncode == 0, result.stderr[-3000:]
+        with open(tmp_path / jobs / "table.csv", newline="") as f:
+            # every column but ACT (a wall time)
+            tables.append([row[:1] + row[2:] for row in csv.reader(f)])
+    assert tables[0] == tables[1]
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("c3f_navigation", ROOT / "examples" / "c3f_navigation.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # the recipe's dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--jobs", "0"], "--jobs 0; expected an int >= 1"),
+        (["--seeds", "a,b"], "--seeds 'a,b'; expected comma-separated ints"),
+        (["--seeds", "-1"], "--seeds '-1'; expected comma-separated ints >= 0"),
+        (["--sequence", "5"], "--sequence 5; expected 1..4"),
+        (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in"),
+    ],
+)
+def test_bad_flags_are_refused_with_the_flag_and_its_value(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        _recipe().parse_config(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

@@ -184,7 +184,9 @@ class MetaLearner:
             meta-training then go through a temporary directory). A rerun with the same ``workdir``
             resumes the sub-task runs; checkpoints are keyed by phase and task index only
             (``checkpoints/meta_train_<i>.pt``, ``meta_train_joint.pt``, ``meta_test.pt``,
-            ``transfer_train_<i>.pt``, ``transfer_test.pt``), so use a fresh ``workdir`` per
+            ``transfer_train_<i>.pt``, ``transfer_test.pt``; the greedy evaluations of the
+            fine-tuning runs in ``meta_test_evals.pt`` / ``transfer_test_evals.pt``, with the
+            parameters evaluated), so use a fresh ``workdir`` per
             configuration (a finished checkpoint is loaded, not retrained). CSV logs go to
             ``logs/<phase>/`` (torchrl ``CSVLogger``).
         checkpoint_every: episodes between checkpoints of each sub-task run.
@@ -560,6 +562,9 @@ class MetaLearner:
     def sequential_transfer(self) -> dict[str, Any]:
         """The baseline: the method trained on the meta-training tasks in turn (each run's final
         parameters initialise the next), then fine-tuned on the test task like :meth:`meta_test`.
+
+        The first run starts from its own random init (seeded by ``(seed, TRANSFER, 0)``), as a
+        plain DCG run does; the fine-tuning uses the same seed and ``fine_tune_method`` as C3F's.
 
         Returns:
             ``{"train_results": [RunResult, ...], "test": <meta_test-like dict>}``.
