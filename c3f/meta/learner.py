@@ -358,7 +358,9 @@ class MetaLearner:
     def _train(self, desc: str, **kwargs: Any) -> RunResult:
         """One :class:`SubTaskTrainer` run (or its resumption) under a progress bar."""
         with self._bar(desc, kwargs["episodes"]) as bar:
-            return SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
+            result = SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
+            bar.update(len(result.episode_metrics) - bar.n)  # a finished run loaded, not trained
+            return result
 
     # -- phase 1 ----------------------------------------------------------------------------------
     def initial_params(self) -> TensorDict:
