@@ -67,7 +67,6 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from torchrl.envs import StepCounter  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from c3f.envs import task_sequence  # noqa: E402
@@ -367,9 +366,7 @@ def plot_c3f_rollout(cfg: Config, result: dict, seed: int, path: Path) -> None:
     limit = task.config.max_steps
     parts = make_method(cfg).build(env)
     parts.loss.value_network_params.data.update_(result["eval_params"][index].detach())
-    env = env.append_transform(parts.actor.env_transforms(env.n_agents)).append_transform(
-        StepCounter(max_steps=limit)
-    )
+    env = parts.acting_env(env, limit)
     env.set_seed(seed)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(limit, parts.actor, break_when_any_done=True)

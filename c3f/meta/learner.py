@@ -41,7 +41,6 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from c3f.envs.conventions import env_sizes, episode_limit
@@ -482,10 +481,7 @@ class MetaLearner:
             limit = episode_limit(env, task)
             parts = self.method.build(env)
             parts.loss.value_network_params.data.update_(params.detach())
-            n_agents = env_sizes(env)[2]
-            env = env.append_transform(parts.actor.env_transforms(n_agents)).append_transform(
-                StepCounter(max_steps=limit)
-            )
+            env = parts.acting_env(env, limit)
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 for j in range(self.eval_episodes):
                     env.set_seed(episode_seed(derive_seed(self.seed, _EVAL), j), static_seed=True)

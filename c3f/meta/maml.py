@@ -28,6 +28,7 @@ from typing import ClassVar, NamedTuple
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from c3f.meta._checks import is_real
 from c3f.modules.network import DCGValueNetwork
 from c3f.objectives.dcg import DCGLoss
 
@@ -351,12 +352,7 @@ def maml_meta_gradient(
     alpha = _check_rate("alpha", alpha)
     if isinstance(inner_steps, bool) or not isinstance(inner_steps, int) or inner_steps < 1:
         raise ValueError(f"inner_steps={inner_steps!r}; expected an int >= 1")
-    if max_grad_norm is not None and not (
-        isinstance(max_grad_norm, numbers.Real)
-        and not isinstance(max_grad_norm, bool)
-        and math.isfinite(max_grad_norm)
-        and max_grad_norm > 0
-    ):
+    if max_grad_norm is not None and not (is_real(max_grad_norm) and max_grad_norm > 0):
         raise ValueError(f"max_grad_norm={max_grad_norm!r}; expected None or a finite float > 0")
     keys = _keys(meta_params)
     # Fresh leaves: the caller's tensors (maybe nn.Parameters) get no .grad and keep their flags.

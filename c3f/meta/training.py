@@ -159,6 +159,14 @@ class Components(NamedTuple):
     target_updater: HardUpdate
     optimizer: torch.optim.Optimizer
 
+    def acting_env(self, env: EnvBase, episode_limit: int) -> EnvBase:
+        """``env`` with what the actor needs (``actor.env_transforms``: InitTracker, zero recurrent
+        state) and a ``StepCounter`` truncating episodes at ``episode_limit`` (a no-op where the env
+        truncates there itself)."""
+        return env.append_transform(self.actor.env_transforms(env_sizes(env).n_agents)).append_transform(
+            StepCounter(max_steps=episode_limit)
+        )
+
 
 class DCGMethod:
     """The DCG algorithm as a "policy + loss + target updater factory" for the meta-learner.
@@ -189,7 +197,7 @@ class DCGMethod:
 
         Sizes come from the specs: ``F`` from ``("agents", "observation")`` ``[N, F]``, ``A`` from
         the ``Categorical`` action spec, ``N`` from the agent dimension. Call
-        ``env.append_transform(components.actor.env_transforms(N))`` before collecting.
+        ``components.acting_env(env, episode_limit)`` gives the env to collect with.
         """
         cfg = self.config
         obs_size, n_actions, n_agents, has_mask = env_sizes(env)
@@ -474,7 +482,7 @@ class SubTaskTrainer:
             sampler=_SubsetSampler(),
             batch_size=cfg.batch_episodes,
         )
-        collectors = [self._collector(env, actor, limit) for env, limit in zip(envs, limits, strict=True)]
+        collectors = [self._collector(parts, env, limit) for env, limit in zip(envs, limits, strict=True)]
         # The RNG stream of training starts here, after whatever the construction consumed.
         torch.manual_seed(self.seed)
         start, metrics = 0, []
@@ -532,16 +540,12 @@ class SubTaskTrainer:
         )
 
     @staticmethod
-    def _collector(env: EnvBase, actor: DCGActor, limit: int) -> Collector:
+    def _collector(parts: Components, env: EnvBase, limit: int) -> Collector:
         """A collector yielding one whole episode (at most ``limit`` steps) per iteration."""
-        # StepCounter truncates at the limit (a no-op where the env truncates there itself), so every
-        # episode fits one collector poll of `limit` frames.
-        env = env.append_transform(actor.env_transforms(env_sizes(env).n_agents)).append_transform(
-            StepCounter(max_steps=limit)
-        )
+        # The StepCounter truncates at the limit, so every episode fits one poll of `limit` frames.
         return Collector(
-            env,
-            actor,
+            parts.acting_env(env, limit),
+            parts.actor,
             frames_per_batch=limit,
             total_frames=-1,
             reset_at_each_iter=True,
