@@ -23,6 +23,7 @@ from c3f.envs.navigation import (
     NavigationConfig,
     NavigationCore,
     NavigationEnv,
+    NavigationParallelEnv,
     plot_rollout,
 )
 from c3f.envs.navigation.tasks import SEQUENCES, TASKS, WORLD, substitute
@@ -65,6 +66,7 @@ def test_table_one_tasks_and_sequences():
     assert counts == {
         "I": (1, 4, 5), "II": (2, 3, 5), "III": (3, 2, 5), "IV": (4, 1, 5),
         "V": (1, 7, 8), "VI": (3, 5, 8), "VII": (5, 3, 8), "VIII": (7, 1, 8),
+        "1x1": (1, 0, 1), "2x2": (2, 0, 2),  # the diagnostic tasks
     }  # fmt: skip
     assert SEQUENCES == {
         1: (("I", "II", "III"), "IV"),
@@ -622,3 +624,30 @@ def test_the_global_rngs_are_left_alone():
     assert torch.equal(torch.random.get_rng_state(), torch_state)
     after = np.random.get_state()
     assert after[0] == np_state[0] and (after[1] == np_state[1]).all() and after[2:] == np_state[2:]
+
+
+def test_navigation_potential_is_the_distance_part_of_the_reward():
+    """With no collision, r_t = R_0 / N_max + Phi(s_{t+1})."""
+    env = make_task("navigation", "1x1").make_env(batch_size=[3], seed=4)
+    td = env.rollout(4, break_when_any_done=False)  # uniform random actions
+    reward, phi = td["next", "reward"], td["next", "potential"]
+    free = td["next", "collisions"] == 0
+    assert free.any()
+    assert torch.allclose(reward[free], (50.0 + phi)[free], atol=1e-3)
+    assert (td["potential"][:, 1:] == td["next", "potential"][:, :-1]).all()
+
+
+def test_navigation_potential_by_hand_and_in_pettingzoo():
+    """Phi(s) = -sum_j min_i dist(i, j) [cm] / N_max; 0 once no robot is left."""
+    env = make_task("navigation", "2x2").make_env(batch_size=[2], seed=1)
+    td = env.reset()
+    core = env.core
+    d = np.linalg.norm(core.targets[:, None] - core.positions[:, :, None], axis=-1)  # [B, robots, targets]
+    expected = -d.min(axis=1).sum(axis=1) * 100.0 / 100
+    assert np.allclose(td["potential"].squeeze(-1).numpy(), expected, atol=1e-4)
+    pz = NavigationParallelEnv(TASKS["2x2"])
+    _, infos = pz.reset(seed=1)
+    assert all(info["potential"] == pytest.approx(float(expected[0]), abs=1e-4) for info in infos.values())
+    crashing = dataclasses.replace(TASKS["1x1"], crashes=(Crash(1, 0, None),))
+    out = NavigationEnv(crashing, seed=0).rollout(1)
+    assert out["next", "terminated"].all() and out["next", "potential"].item() == 0.0

@@ -124,8 +124,13 @@ class NavigationCore:
     ``[B, T, 2]``, :attr:`covered` ``[B, T]``, :attr:`steps`, :attr:`episode_collisions` and
     :attr:`episode_crashes` ``[B]``. Treat them as read-only; change the worlds only through
     :meth:`reset` and :meth:`step`. After each call, :attr:`observation` ``[B, N, F]``,
-    :attr:`state` ``[B, S]``, :attr:`action_mask` ``[B, N, A]`` and :attr:`adjacency`
-    ``[B, N, N]`` hold fresh arrays.
+    :attr:`state` ``[B, S]``, :attr:`action_mask` ``[B, N, A]``, :attr:`adjacency`
+    ``[B, N, N]`` and :attr:`potential` ``[B]`` hold fresh arrays.
+
+    :attr:`potential` is ``-sum_j min_i dist(i, j) / N_max`` over the live robots (in the reward's
+    distance unit): the distance part of eq. (6)'s per-step reward, evaluated at the current
+    state, i.e. ``Phi(s)`` for potential-based shaping ``r + k (gamma Phi(s') - Phi(s))``
+    (Ng et al., 1999), which keeps the optimal policy (0 when no robot is left).
 
     Randomness (target positions, random crashes) comes from one numpy generator per env; env
     ``b`` is seeded with ``seed + b``, so a batch equals ``B`` single envs seeded ``seed, seed + 1, ...``.
@@ -764,3 +769,6 @@ class NavigationCore:
         mask[~alive, 1:] = False
 
         self.observation, self.state, self.action_mask, self.adjacency = obs, state, mask, adjacency
+        dist = np.where(alive[:, :, None], self._target_distances(), np.inf).min(axis=1)  # [B, T]
+        nearest = np.where(alive.any(axis=1), dist.sum(axis=1), 0.0)
+        self.potential = -nearest * cfg.unit_scale / cfg.max_steps

@@ -33,7 +33,7 @@ class NavigationParallelEnv(ParallelEnv):
     vector as ``("agents", "observation")`` of the TorchRL env); every live agent gets the team
     reward of eq. (6). ``state()`` is the global state. ``infos[agent]`` holds ``slot``,
     ``robot_type`` (index into :data:`~c3f.envs.navigation.config.TYPE_NAMES`), ``crashed`` and
-    the metrics ``collisions``, ``episode_collisions`` and ``targets_covered`` (numbers only, so
+    the metrics ``collisions``, ``episode_collisions``, ``targets_covered`` and ``potential`` (numbers only, so
     TorchRL's ``PettingZooWrapper`` can turn them into specs).
 
     Actions: ``step`` needs one action for every agent in ``agents``; actions for possible agents
@@ -154,6 +154,7 @@ class NavigationParallelEnv(ParallelEnv):
             "collisions": collisions,
             "episode_collisions": int(core.episode_collisions[0]),
             "targets_covered": int(core.covered[0].sum()),
+            "potential": float(core.potential[0]),
         }
 
     # -- ParallelEnv API -------------------------------------------------------------------------

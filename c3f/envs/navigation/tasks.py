@@ -81,7 +81,14 @@ _TABLE_I = {
     "VII": (5, 3, 8),
     "VIII": (7, 1, 8),
 }
-TASKS: dict[str, NavigationConfig] = {name: team_task(*counts) for name, counts in _TABLE_I.items()}
+#: The smallest cases for diagnosing learning: one TurtleBot3 / one target (DCG reduces to a DRQN),
+#: two TurtleBot3s / two targets (the smallest team that must split the targets).
+_DIAGNOSTIC = {"1x1": (1, 0, 1), "2x2": (2, 0, 2)}
+#: Table I's tasks I-VIII, then the diagnostic tasks "1x1" and "2x2"; all share the observation
+#: and state sizes (``max_robots = max_targets = 8``).
+TASKS: dict[str, NavigationConfig] = {
+    name: team_task(*counts) for name, counts in {**_TABLE_I, **_DIAGNOSTIC}.items()
+}
 #: Table I: sequence -> (three meta-training tasks, the meta-testing task).
 SEQUENCES: dict[int, tuple[tuple[str, ...], str]] = {
     1: (("I", "II", "III"), "IV"),

@@ -47,6 +47,9 @@ class NavigationEnv(EnvBase):
       substitute, if any, already fills the slot, at rest at the slot's start pose: a policy
       should reset that slot's memory).
     * ``"state"`` float32 ``[*B, S]`` (see ``config.state_layout()``).
+    * ``"potential"`` float32 ``[*B, 1]``: ``Phi(s)`` of the state, the distance part of the
+      reward at this state (:attr:`~c3f.envs.navigation.core.NavigationCore.potential`), for
+      potential-based shaping.
     * ``"reward"`` float32 ``[*B, 1]``: the team reward of eq. (6) per step,
       ``(R0 - sum_j min_i dist(i, j) - lambda * N_col) / N_max``, so an episode of ``N_max``
       steps returns ``R`` of eq. (6). Distances in ``config.distance_unit`` (cm by default).
@@ -131,6 +134,7 @@ class NavigationEnv(EnvBase):
                     shape=(*b, n),
                 ),
                 "state": Unbounded((*b, cfg.state_dim), device=dev),
+                "potential": Unbounded((*b, 1), device=dev),
                 **{key: count() for key in METRIC_KEYS},
             },
             shape=b,
@@ -174,6 +178,7 @@ class NavigationEnv(EnvBase):
                 device=self.device,
             ),
             "state": self._tensor(core.state),
+            "potential": self._tensor(core.potential.astype(np.float32)[:, None]),
             "collisions": self._tensor(collisions[:, None]),
             "episode_collisions": self._tensor(core.episode_collisions[:, None].copy()),
             "targets_covered": self._tensor(core.covered.sum(axis=1, keepdims=True)),
