@@ -28,6 +28,14 @@ from c3f.envs.navigation.config import (
 from c3f.envs.navigation.core import NavigationCore, StepResult
 from c3f.envs.navigation.pettingzoo_env import NavigationParallelEnv
 from c3f.envs.navigation.plotting import plot_rollout, plot_trajectories, render_frame
+from c3f.envs.navigation.policies import (
+    GreedyAssignmentPolicy,
+    NavigationPolicy,
+    RandomPolicy,
+    ReferenceReturns,
+    StopPolicy,
+    reference_returns,
+)
 from c3f.envs.navigation.tasks import SEQUENCES, TASKS, substitute
 from c3f.envs.navigation.torchrl_env import NavigationEnv
 
@@ -42,14 +50,20 @@ __all__ = [
     "BoxObstacle",
     "CircleObstacle",
     "Crash",
+    "GreedyAssignmentPolicy",
     "NavigationConfig",
     "NavigationCore",
     "NavigationEnv",
     "NavigationParallelEnv",
+    "NavigationPolicy",
+    "RandomPolicy",
+    "ReferenceReturns",
     "RobotType",
     "StepResult",
+    "StopPolicy",
     "plot_rollout",
     "plot_trajectories",
+    "reference_returns",
     "render_frame",
     "substitute",
 ]
