@@ -27,7 +27,9 @@ from c3f.meta.training import (
     RunResult,
     SubTaskTrainer,
     derive_seed,
+    episode_collector,
     episode_seed,
+    greedy_returns,
 )
 
 __all__ = [
@@ -37,7 +39,9 @@ __all__ = [
     "DCGMethod",
     "RunResult",
     "SubTaskTrainer",
+    "episode_collector",
     "episode_seed",
+    "greedy_returns",
     "MetaLearner",
     "MetaMode",
     "MetaResult",

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,19 +36,34 @@ import torch
 from tensordict import TensorDict, TensorDictBase, pad
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
-from torchrl.envs import EnvBase, StepCounter
-from torchrl.objectives import HardUpdate
+from torchrl.envs import EnvBase, ExplorationType, StepCounter
+from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
-from c3f.envs.conventions import env_sizes, episode_limit
+from c3f.envs.conventions import env_sizes
+from c3f.envs.conventions import episode_limit as find_episode_limit
 from c3f.meta._checks import check, is_int, is_real
 from c3f.modules.actors import DCGActor
 from c3f.modules.graph import CoordinationGraph
 from c3f.modules.network import DCGValueNetwork
 from c3f.objectives.dcg import DCGLoss
 
-__all__ = ["Components", "DCGConfig", "DCGMethod", "RunResult", "SubTaskTrainer", "episode_seed"]
+__all__ = [
+    "Components",
+    "DCGConfig",
+    "DCGMethod",
+    "RunResult",
+    "SubTaskTrainer",
+    "episode_collector",
+    "episode_seed",
+    "greedy_returns",
+]
 
 GRAPHS = ("full", "cycle", "line", "star", "empty")
+OPTIMIZERS = ("rmsprop", "adam")
+TARGET_UPDATES = ("hard", "polyak")
+VALUE_ESTIMATORS = ("td0", "nstep", "td_lambda")
+#: The key of ``Phi(s)`` for potential-based reward shaping (``DCGConfig.potential_shaping``).
+POTENTIAL_KEY = "potential"
 CHECKPOINT_VERSION = 1
 
 # Stored besides the loss's in_keys: the padding mask and the time-limit flag.
@@ -62,16 +78,30 @@ class DCGConfig:
         hidden_size: GRU size H of the history encoder.
         rank: low-rank payoff factors K (None: full-rank payoffs).
         last_action: feed each agent's previous action (one-hot) to its encoder.
-        lr: RMSprop learning rate.
-        optim_alpha: RMSprop smoothing constant ``alpha``.
-        optim_eps: RMSprop ``eps``.
+        state_value: DCG-S: add the state-value head V(s) on the env's global ``"state"``.
+        optimizer: ``"rmsprop"`` (the reference's) or ``"adam"``.
+        lr: learning rate.
+        optim_alpha: RMSprop smoothing constant ``alpha`` (unused by Adam).
+        optim_eps: the optimiser's ``eps``.
         grad_clip: max gradient norm (``clip_grad_norm_``) per step.
         gamma: discount.
+        value_estimator: the TD target: ``"td0"`` (eq. 3), ``"nstep"`` (``n_steps``-step returns,
+            :func:`~c3f.objectives.dcg.n_step_target`) or ``"td_lambda"`` (TorchRL's TD(lambda)
+            with ``td_lambda``); every target bootstraps from max-plus on the target network.
+        n_steps: n of the ``"nstep"`` target.
+        td_lambda: lambda of the ``"td_lambda"`` target.
         batch_episodes: whole episodes per gradient step; learning starts once this many are stored.
         buffer_episodes: replay capacity in episodes (FIFO).
-        target_update_episodes: hard copy of the online into the target parameters every this many
-            collected episodes.
-        eps_start, eps_end, eps_anneal_steps: linear epsilon schedule over env steps.
+        episodes_per_poll: k: every poll of the collector runs k episodes at once in one batched
+            env of k worlds (``factory(batch_size=[k])``); episode counts must be multiples of k.
+        updates_per_episode: gradient steps per collected episode (k x this per poll).
+        target_update: ``"hard"``: copy the online into the target parameters every
+            ``target_update_episodes`` collected episodes; ``"polyak"``: after every gradient step,
+            ``target <- (1 - polyak_tau) target + polyak_tau online`` (TorchRL's ``SoftUpdate``).
+        target_update_episodes: the hard copy's interval in episodes.
+        polyak_tau: the Polyak rate.
+        eps_start, eps_end, eps_anneal_steps: linear epsilon schedule over env steps (of all
+            worlds). Per phase: the meta-learner's ``fine_tune_method`` carries its own schedule.
         reward_scale, reward_loc: the learning signal is ``reward * reward_scale + reward_loc``
             (as torchrl's ``RewardScaling``), applied to the rewards stored for the loss; the
             recorded returns stay the env's. Where no action can end an episode early (fixed-length
@@ -79,6 +109,14 @@ class DCGConfig:
             ``reward_loc`` does not change the optimal policy; it removes a reward offset that no
             action can change (e.g. eq. (6)'s ``R_0 / N_max`` per step), which the Q-values would
             otherwise have to learn first.
+        potential_shaping: k of potential-based shaping (Ng et al., 1999): the learning signal
+            gains ``k * (gamma * Phi(s') - Phi(s))`` (``Phi(s') = 0`` at a termination), with
+            ``Phi`` read from the env's ``"potential"`` entry (0: off). The optimal policy is kept
+            and the recorded returns stay the env's. With the navigation env's potential (the
+            distance part of eq. (6)'s reward) and ``k = 1 / (1 - gamma)`` the distance part of
+            the signal becomes ``(Phi(s') - Phi(s)) / (1 - gamma)``: each step's progress towards
+            the targets, instead of a state-dependent offset that no action changes. Applied
+            before ``reward_scale`` / ``reward_loc``.
         use_adjacency: dynamic coordination graph: switch edges off with ``("agents", "adjacency")``
             in the actor's max-plus and in the loss.
         graph: coordination graph topology over the team: one of ``"full"``, ``"cycle"``, ``"line"``,
@@ -100,25 +138,36 @@ class DCGConfig:
     hidden_size: int = 64
     rank: int | None = None
     last_action: bool = True
+    state_value: bool = False
+    optimizer: str = "rmsprop"
     lr: float = 5e-4
     optim_alpha: float = 0.99
     optim_eps: float = 1e-5
     grad_clip: float = 10.0
     gamma: float = 0.99
+    value_estimator: str = "td0"
+    n_steps: int = 3
+    td_lambda: float = 0.8
     batch_episodes: int = 32
     buffer_episodes: int = 500
+    episodes_per_poll: int = 1
+    updates_per_episode: int = 1
+    target_update: str = "hard"
     target_update_episodes: int = 200
+    polyak_tau: float = 0.005
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_anneal_steps: int = 50_000
     reward_scale: float = 1.0
     reward_loc: float = 0.0
+    potential_shaping: float = 0.0
     use_adjacency: bool = False
     graph: str = "full"
     max_plus_iterations: int = 8
 
     def __post_init__(self) -> None:
         positive_ints = ("hidden_size", "batch_episodes", "buffer_episodes", "target_update_episodes")
+        positive_ints += ("episodes_per_poll", "updates_per_episode", "n_steps")
         for name in (*positive_ints, "eps_anneal_steps", "max_plus_iterations"):
             value = getattr(self, name)
             check(name, value, is_int(value) and value >= 1, "an int >= 1")
@@ -128,7 +177,7 @@ class DCGConfig:
             self.rank is None or (is_int(self.rank) and self.rank >= 1),
             "None or an int >= 1",
         )
-        for name in ("last_action", "use_adjacency"):
+        for name in ("last_action", "use_adjacency", "state_value"):
             check(name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
         for name in ("lr", "optim_eps", "grad_clip"):
             value = getattr(self, name)
@@ -140,7 +189,32 @@ class DCGConfig:
             "a finite float > 0",
         )
         check("reward_loc", self.reward_loc, is_real(self.reward_loc), "a finite float")
-        for name in ("optim_alpha", "gamma", "eps_start", "eps_end"):
+        check(
+            "potential_shaping",
+            self.potential_shaping,
+            is_real(self.potential_shaping) and self.potential_shaping >= 0,
+            "a finite float >= 0",
+        )
+        check(
+            "polyak_tau",
+            self.polyak_tau,
+            is_real(self.polyak_tau) and 0 < self.polyak_tau <= 1,
+            "a float in (0, 1]",
+        )
+        check("optimizer", self.optimizer, self.optimizer in OPTIMIZERS, f"one of {OPTIMIZERS}")
+        check(
+            "target_update",
+            self.target_update,
+            self.target_update in TARGET_UPDATES,
+            f"one of {TARGET_UPDATES}",
+        )
+        check(
+            "value_estimator",
+            self.value_estimator,
+            self.value_estimator in VALUE_ESTIMATORS,
+            f"one of {VALUE_ESTIMATORS}",
+        )
+        for name in ("optim_alpha", "gamma", "eps_start", "eps_end", "td_lambda"):
             value = getattr(self, name)
             check(name, value, is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
         check("graph", self.graph, self.graph in GRAPHS, f"one of {GRAPHS}")
@@ -156,7 +230,7 @@ class Components(NamedTuple):
     value_network: DCGValueNetwork
     actor: DCGActor
     loss: DCGLoss
-    target_updater: HardUpdate
+    target_updater: HardUpdate | SoftUpdate
     optimizer: torch.optim.Optimizer
 
     def acting_env(self, env: EnvBase, episode_limit: int) -> EnvBase:
@@ -202,6 +276,13 @@ class DCGMethod:
         cfg = self.config
         obs_size, n_actions, n_agents, has_mask = env_sizes(env)
         graph = getattr(CoordinationGraph, cfg.graph)(n_agents)
+        state_size = None
+        if cfg.state_value:
+            if "state" not in env.full_observation_spec:
+                raise ValueError(
+                    "state_value=True but the env has no global 'state' entry; expected one for DCG-S"
+                )
+            state_size = int(env.full_observation_spec["state"].shape[-1])
         value_network = DCGValueNetwork(
             obs_size,
             n_actions,
@@ -209,6 +290,7 @@ class DCGMethod:
             hidden_size=cfg.hidden_size,
             last_action=cfg.last_action,
             rank=cfg.rank,
+            state_size=state_size,
         )
         adjacency_key = ("agents", "adjacency") if cfg.use_adjacency else None
         actor = DCGActor(
@@ -222,13 +304,27 @@ class DCGMethod:
             iterations=cfg.max_plus_iterations,
         )
         loss = DCGLoss(value_network, use_edge_mask=cfg.use_adjacency, iterations=cfg.max_plus_iterations)
-        loss.make_value_estimator(gamma=cfg.gamma)
-        # torchrl's HardUpdate copies when its counter reaches the interval and counts from 0, i.e.
-        # every (interval + 1) steps: interval - 1 gives a copy every `target_update_episodes` steps.
-        target_updater = HardUpdate(loss, value_network_update_interval=cfg.target_update_episodes - 1)
-        optimizer = torch.optim.RMSprop(
-            loss.parameters(), lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps
-        )
+        if cfg.value_estimator == "td0":
+            loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+        elif cfg.value_estimator == "nstep":
+            loss.make_value_estimator("nstep", gamma=cfg.gamma, n_steps=cfg.n_steps)
+        else:
+            loss.make_value_estimator(ValueEstimators.TDLambda, gamma=cfg.gamma, lmbda=cfg.td_lambda)
+        if cfg.target_update == "polyak":
+            with warnings.catch_warnings():
+                # torchrl warns for tau > 0.5, suspecting eps was meant; here tau is meant.
+                warnings.filterwarnings("ignore", message="Found an eps value", category=UserWarning)
+                target_updater = SoftUpdate(loss, tau=cfg.polyak_tau)
+        else:
+            # torchrl's HardUpdate copies when its counter reaches the interval and counts from 0,
+            # i.e. every (interval + 1) steps: interval - 1 copies every `target_update_episodes`.
+            target_updater = HardUpdate(loss, value_network_update_interval=cfg.target_update_episodes - 1)
+        if cfg.optimizer == "adam":
+            optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, eps=cfg.optim_eps)
+        else:
+            optimizer = torch.optim.RMSprop(
+                loss.parameters(), lr=cfg.lr, alpha=cfg.optim_alpha, eps=cfg.optim_eps
+            )
         return Components(value_network, actor, loss, target_updater, optimizer)
 
 
@@ -297,6 +393,80 @@ def atomic_save(obj: Any, path: Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def episode_collector(
+    parts: Components, env: EnvBase, limit: int, episodes: int, **collector_kwargs: Any
+) -> Collector:
+    """A TorchRL ``Collector`` yielding ``episodes`` whole episodes (at most ``limit`` steps each)
+    per iteration, one per world of the batched ``env`` (``batch_size=[episodes]``; unbatched for
+    one), as ``[episodes, T_max]`` with ``("collector", "mask")``; every iteration starts from a
+    reset."""
+    # The StepCounter truncates at the limit, so every world's episode fits one poll of `limit` steps.
+    return Collector(
+        parts.acting_env(env, limit),
+        parts.actor,
+        frames_per_batch=episodes * limit,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        trajs_per_batch=episodes,
+        traj_format="padded",
+        auto_register_policy_transforms=False,
+        **collector_kwargs,
+    )
+
+
+def greedy_returns(
+    method: DCGMethod,
+    params: TensorDictBase | Mapping,
+    task: Any,
+    *,
+    worlds: int,
+    seed: int,
+    episode_limit: int | None = None,
+) -> list[float]:
+    """The undiscounted returns of the greedy policy (max-plus, no exploration) with ``params``
+    on ``worlds`` fixed evaluation worlds: one batched env ``task.make_env(batch_size=[worlds])``
+    seeded ``seed`` (world ``i`` gets ``seed + i``), one episode each. Deterministic; the torch
+    global RNG is left as it was.
+
+    Examples:
+        >>> from c3f.envs import make_task
+        >>> method = DCGMethod(DCGConfig(hidden_size=8))
+        >>> task = make_task("navigation", "1x1")
+        >>> env = task.make_env()
+        >>> params = method.build(env).loss.value_network_params.data
+        >>> first = greedy_returns(method, params, task, worlds=2, seed=7, episode_limit=5)
+        >>> first == greedy_returns(method, params, task, worlds=2, seed=7, episode_limit=5), len(first)
+        (True, 2)
+    """
+    check("worlds", worlds, is_int(worlds) and worlds >= 1, "an int >= 1")
+    check("seed", seed, is_int(seed) and seed >= 0, "an int >= 0")
+    factory = getattr(task, "make_env", task)
+    rng = torch.random.get_rng_state()
+    try:
+        env = factory(batch_size=[worlds])
+        limit = episode_limit or find_episode_limit(env, task)
+        if limit is None:
+            raise ValueError(
+                "episode_limit=None and the task has no max_steps/episode_limit; pass episode_limit"
+            )
+        parts = method.build(env)
+        init = TensorDict(params) if isinstance(params, Mapping) else params
+        parts.loss.value_network_params.data.update_(init.detach())
+        collector = episode_collector(
+            parts, env, limit, worlds, exploration_type=ExplorationType.DETERMINISTIC
+        )
+        try:
+            collector.env.set_seed(int(seed), static_seed=True)
+            data = next(iter(collector))
+        finally:
+            collector.shutdown()
+    finally:
+        torch.random.set_rng_state(rng)
+    mask = data.get(("collector", "mask"))
+    reward = data.get(("next", "reward")).squeeze(-1)
+    return (reward * mask).sum(-1).tolist()
 
 
 class SubTaskTrainer:
@@ -373,6 +543,8 @@ class SubTaskTrainer:
         check("on_episode", on_episode, on_episode is None or callable(on_episode), "None or a callable")
         check("method", method, hasattr(method, "build") and hasattr(method, "config"), "a DCGMethod")
         check("episodes", episodes, is_int(episodes) and episodes >= 0, "an int >= 0")
+        k = method.config.episodes_per_poll
+        check("episodes", episodes, episodes % k == 0, f"a multiple of episodes_per_poll={k}")
         check("seed", seed, is_int(seed) and seed >= 0, "an int >= 0")
         check(
             "checkpoint_every",
@@ -410,7 +582,7 @@ class SubTaskTrainer:
             "target_params": _plain(parts.loss.target_value_network_params.data),
             "optimizer": parts.optimizer.state_dict(),
             "epsilon": egreedy.eps.detach().clone(),
-            "target_updater_counter": int(parts.target_updater.counter),
+            "target_updater_counter": int(getattr(parts.target_updater, "counter", 0)),
             "replay_buffer": buffer.state_dict(),
             "rng_state": torch.random.get_rng_state(),
             "episode_returns": [m["return"] for m in metrics],
@@ -435,7 +607,8 @@ class SubTaskTrainer:
         loss.target_value_network_params.data.update_(TensorDict(state["target_params"]))
         parts.optimizer.load_state_dict(state["optimizer"])
         parts.actor.egreedy.eps.copy_(state["epsilon"])
-        parts.target_updater.counter = state["target_updater_counter"]
+        if isinstance(parts.target_updater, HardUpdate):
+            parts.target_updater.counter = state["target_updater_counter"]
         buffer.load_state_dict(state["replay_buffer"])
         torch.random.set_rng_state(state["rng_state"])
         return int(state["episode"]), [dict(m) for m in state["episode_metrics"]]
@@ -455,10 +628,16 @@ class SubTaskTrainer:
     def _run(self) -> RunResult:
         cfg = self.config
         torch.manual_seed(self.seed)
-        envs = [factory() for factory in self._factories]
+        k = cfg.episodes_per_poll
+        envs = [factory(batch_size=[k]) if k > 1 else factory() for factory in self._factories]
+        if cfg.potential_shaping and any(POTENTIAL_KEY not in env.full_observation_spec for env in envs):
+            raise ValueError(
+                f"potential_shaping={cfg.potential_shaping!r} but an env has no {POTENTIAL_KEY!r} entry; "
+                "expected an env that writes Phi(s) (e.g. the navigation env), or potential_shaping=0"
+            )
         limits = []
         for i, env in enumerate(envs):
-            limit = self.episode_limit or episode_limit(env, self.tasks[i])
+            limit = self.episode_limit or find_episode_limit(env, self.tasks[i])
             if limit is None:
                 raise ValueError(
                     f"episode_limit=None and task {i} has no max_steps/episode_limit; pass episode_limit"
@@ -491,44 +670,48 @@ class SubTaskTrainer:
             start, metrics = self._restore(state, parts, buffer)
         try:
             batches = [iter(collector) for collector in collectors]
-            for episode in range(start, self.episodes):
+            for first in range(start, self.episodes, k):
                 tic = time.perf_counter()
-                task = episode % len(collectors)
+                poll = first // k
+                task = poll % len(collectors)
                 epsilon = float(actor.egreedy.eps)
-                collectors[task].env.set_seed(episode_seed(self.seed, episode), static_seed=True)
-                data = next(batches[task])[0]  # [T_e]: one whole episode
-                length = data.shape[0]
-                if length > limits[task]:
-                    raise RuntimeError(f"an episode of {length} steps exceeds episode_limit={limits[task]}")
-                actor.step(length)
-                row = {
-                    "return": float(data["next", "reward"].sum()),
-                    "length": float(length),
-                    "epsilon": epsilon,
-                }
-                if len(collectors) > 1:
-                    row["task"] = float(task)
-                # Only what the loss reads (+ mask, truncated): about half of the collected keys.
-                # The recurrent states are left out too: every item starts at a reset (is_init at
-                # t = 0), from which the loss's encoder recomputes them.
-                item = data.select(*loss.in_keys, *_EXTRA_KEYS, strict=False).exclude(*recomputed)
-                if cfg.reward_scale != 1.0 or cfg.reward_loc != 0.0:
-                    reward = item.get(("next", "reward"))
-                    item.set(("next", "reward"), reward * cfg.reward_scale + cfg.reward_loc)
-                if length < pad_to:
-                    item = pad(item, [0, pad_to - length])
-                buffer.extend(item.unsqueeze(0))
-                row.update(self._learn(parts, buffer))
-                parts.target_updater.step()
-                row["time_s"] = time.perf_counter() - tic
-                metrics.append(row)
-                done = episode + 1
+                # World i of the poll is seeded episode_seed(seed, first) + i (c3f's env convention).
+                collectors[task].env.set_seed(episode_seed(self.seed, first), static_seed=True)
+                data = next(batches[task])  # [k, T_max]: k whole episodes, padded
+                lengths = data.get(("collector", "mask")).sum(-1).tolist()
+                if max(lengths) > limits[task]:
+                    raise RuntimeError(
+                        f"an episode of {max(lengths)} steps exceeds episode_limit={limits[task]}"
+                    )
+                actor.step(int(sum(lengths)))
+                rows = []
+                for i, length in enumerate(lengths):
+                    episode = data[i, :length]
+                    row = {
+                        "return": float(episode["next", "reward"].sum()),
+                        "length": float(length),
+                        "epsilon": epsilon,
+                    }
+                    if len(collectors) > 1:
+                        row["task"] = float(task)
+                    rows.append(row)
+                    buffer.extend(self._replay_item(episode, loss, recomputed, pad_to).unsqueeze(0))
+                learned = self._learn(parts, buffer, cfg.updates_per_episode * len(lengths))
+                if isinstance(parts.target_updater, HardUpdate):
+                    for _ in lengths:  # the hard copy's interval counts episodes
+                        parts.target_updater.step()
+                seconds = (time.perf_counter() - tic) / len(lengths)
+                for row in rows:
+                    row.update(learned, time_s=seconds)
+                metrics.extend(rows)
+                done = first + len(lengths)
                 if self.checkpoint_path is not None and (
-                    done % self.checkpoint_every == 0 or done == self.episodes
+                    done // self.checkpoint_every > first // self.checkpoint_every or done == self.episodes
                 ):
                     atomic_save(self._state(parts, buffer, done, metrics), self.checkpoint_path)
                 if self.on_episode is not None:
-                    self.on_episode(episode, row)
+                    for i, row in enumerate(rows):
+                        self.on_episode(first + i, row)
         finally:
             for collector in collectors:
                 collector.shutdown()
@@ -539,35 +722,48 @@ class SubTaskTrainer:
             replay_buffer=buffer,
         )
 
-    @staticmethod
-    def _collector(parts: Components, env: EnvBase, limit: int) -> Collector:
-        """A collector yielding one whole episode (at most ``limit`` steps) per iteration."""
-        # The StepCounter truncates at the limit, so every episode fits one poll of `limit` frames.
-        return Collector(
-            parts.acting_env(env, limit),
-            parts.actor,
-            frames_per_batch=limit,
-            total_frames=-1,
-            reset_at_each_iter=True,
-            trajs_per_batch=1,
-            traj_format="padded",
-            auto_register_policy_transforms=False,
-        )
+    def _collector(self, parts: Components, env: EnvBase, limit: int) -> Collector:
+        return episode_collector(parts, env, limit, self.config.episodes_per_poll)
 
-    def _learn(self, parts: Components, buffer) -> dict[str, float]:
-        nan = float("nan")
+    def _replay_item(
+        self, episode: TensorDictBase, loss: DCGLoss, recomputed: tuple, pad_to: int
+    ) -> TensorDictBase:
+        """One episode ``[T_e]`` as stored: what the loss reads, the learning signal, padding to ``pad_to``."""
+        cfg = self.config
+        # Only what the loss reads (+ mask, truncated): about half of the collected keys. The
+        # recurrent states are left out too: every item starts at a reset (is_init at t = 0), from
+        # which the loss's encoder recomputes them.
+        item = episode.select(*loss.in_keys, *_EXTRA_KEYS, strict=False).exclude(*recomputed)
+        reward = item.get(("next", "reward"))
+        if cfg.potential_shaping:
+            phi, next_phi = episode.get(POTENTIAL_KEY), episode.get(("next", POTENTIAL_KEY))
+            next_phi = torch.where(episode.get(("next", "terminated")), 0.0, next_phi)
+            reward = reward + cfg.potential_shaping * (cfg.gamma * next_phi - phi)
+        if cfg.reward_scale != 1.0 or cfg.reward_loc != 0.0:
+            reward = reward * cfg.reward_scale + cfg.reward_loc
+        item.set(("next", "reward"), reward)
+        length = episode.shape[0]
+        return pad(item, [0, pad_to - length]) if length < pad_to else item
+
+    def _learn(self, parts: Components, buffer, updates: int) -> dict[str, float]:
+        """``updates`` gradient steps (each on ``batch_episodes`` sampled episodes); the mean
+        loss, TD error, Q-value and (pre-clip) gradient norm over them."""
+        keys = ("loss", "td_error_abs", "q_value", "grad_norm")
         if len(buffer) < self.config.batch_episodes:
-            return {"loss": nan, "td_error_abs": nan, "q_value": nan, "grad_norm": nan}
-        batch = buffer.sample()  # [batch_episodes, T]
-        out = parts.loss(batch)
-        parts.optimizer.zero_grad()
-        out["loss"].backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(parts.loss.parameters(), self.config.grad_clip)
-        parts.optimizer.step()
-        out = out.detach()
-        return {
-            "loss": float(out["loss"]),
-            "td_error_abs": float(out["td_error_abs"]),
-            "q_value": float(out["q_value"]),
-            "grad_norm": float(grad_norm),
-        }
+            return dict.fromkeys(keys, float("nan"))
+        sums = dict.fromkeys(keys, 0.0)
+        polyak = isinstance(parts.target_updater, SoftUpdate)
+        for _ in range(updates):
+            batch = buffer.sample()  # [batch_episodes, T]
+            out = parts.loss(batch)
+            parts.optimizer.zero_grad()
+            out["loss"].backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(parts.loss.parameters(), self.config.grad_clip)
+            parts.optimizer.step()
+            if polyak:
+                parts.target_updater.step()
+            out = out.detach()
+            for key in keys[:3]:
+                sums[key] += float(out[key])
+            sums["grad_norm"] += float(grad_norm)
+        return {key: value / updates for key, value in sums.items()}

@@ -22,7 +22,7 @@ from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
 from c3f.modules.maxplus import joint_q, max_plus
 from c3f.modules.network import DCGValueNetwork
 
-__all__ = ["DCGLoss", "dcg_bootstrap_value", "dcg_loss", "dcg_td_loss"]
+__all__ = ["DCGLoss", "dcg_bootstrap_value", "dcg_loss", "dcg_td_loss", "n_step_target"]
 
 _LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
 
@@ -108,6 +108,103 @@ def dcg_td_loss(
     if mask.dtype != torch.bool:
         raise ValueError(f"mask has dtype {mask.dtype}; expected torch.bool")
     return (distance * mask).sum() / mask.sum().clamp_min(1)
+
+
+def n_step_target(
+    reward: torch.Tensor,
+    next_value: torch.Tensor,
+    done: torch.Tensor,
+    terminated: torch.Tensor,
+    *,
+    gamma: float,
+    n_steps: int,
+) -> torch.Tensor:
+    """n-step TD targets along the last (time) dimension of ``[*B, T]`` sequences.
+
+    ``y_t = sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - terminated_{t+m-1}) V(s_{t+m})`` with
+    ``m = min(n, steps up to and including the first done at or after t, steps left in the
+    sequence)``: the sum stops at an episode end (a truncated end bootstraps from its next value,
+    a terminated one does not) and at the sequence end, where the last ``next_value`` bootstraps.
+    ``n_steps=1`` is TD(0).
+
+    Args:
+        reward, next_value: float ``[*B, T]``; ``next_value[..., t]`` is the bootstrap value of
+            the state after step ``t``.
+        done, terminated: bool ``[*B, T]`` (``done`` = terminated or truncated).
+
+    Keyword Args:
+        gamma: discount in [0, 1].
+        n_steps: n >= 1.
+
+    Examples:
+        >>> r = torch.tensor([1.0, 2.0, 3.0])
+        >>> v = torch.tensor([10.0, 20.0, 30.0])
+        >>> d = torch.tensor([False, False, True])
+        >>> n_step_target(r, v, d, d, gamma=0.5, n_steps=2)  # 1 + .5*2 + .25*20, 2 + .5*3, 3
+        tensor([7.0000, 3.5000, 3.0000])
+    """
+    if not (isinstance(n_steps, int) and not isinstance(n_steps, bool) and n_steps >= 1):
+        raise ValueError(f"n_steps={n_steps!r}; expected an int >= 1")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
+    for name, value in (("next_value", next_value), ("done", done), ("terminated", terminated)):
+        if value.shape != reward.shape:
+            raise ValueError(
+                f"{name} has shape {tuple(value.shape)}; expected {tuple(reward.shape)} (reward's)"
+            )
+    for name, value in (("done", done), ("terminated", terminated)):
+        if value.dtype != torch.bool:
+            raise ValueError(f"{name} has dtype {value.dtype}; expected torch.bool")
+    T = reward.shape[-1]
+    target = torch.zeros_like(reward)
+    running = torch.ones_like(reward, dtype=torch.bool)  # the sum for start t still goes on
+    discount = torch.ones_like(reward)
+    # Walk k = 0..n-1 steps ahead of every start t at once; the shifted tensors are [*B, T - k].
+    for k in range(min(n_steps, T)):
+        idx = slice(k, T)
+        live = running[..., : T - k]
+        r, d, term, v = reward[..., idx], done[..., idx], terminated[..., idx], next_value[..., idx]
+        target[..., : T - k] += torch.where(live, discount[..., : T - k] * r, 0.0)
+        # Bootstrap where the sum stops after this step: an episode end, the n-th step or the
+        # sequence's last step.
+        stops = live & (d | (k == n_steps - 1))
+        stops[..., -1] |= live[..., -1]  # the start whose window reaches the sequence end
+        boot = gamma * discount[..., : T - k] * (~term).to(reward.dtype) * v
+        target[..., : T - k] += torch.where(stops, boot, 0.0)
+        running[..., : T - k] = live & ~stops
+        discount[..., : T - k] *= gamma
+    return target
+
+
+class NStepEstimator:
+    """The value estimator of ``DCGLoss.make_value_estimator("nstep", n_steps=n)``: the targets of
+    :func:`n_step_target` from a ``[*B, T]`` TensorDict, in the shape of TorchRL's estimators
+    (``set_keys``, ``value_estimate(tensordict, next_value=...)``)."""
+
+    def __init__(self, *, gamma: float, n_steps: int) -> None:
+        if not (isinstance(gamma, (int, float)) and 0.0 <= gamma <= 1.0):
+            raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
+        if not (isinstance(n_steps, int) and not isinstance(n_steps, bool) and n_steps >= 1):
+            raise ValueError(f"n_steps={n_steps!r}; expected an int >= 1")
+        self.gamma, self.n_steps = float(gamma), n_steps
+        self.keys = {"reward": "reward", "done": "done", "terminated": "terminated"}
+
+    def set_keys(self, **keys: NestedKey) -> None:
+        self.keys.update({k: v for k, v in keys.items() if k in self.keys})
+
+    def value_estimate(self, tensordict: TensorDictBase, next_value: torch.Tensor) -> torch.Tensor:
+        def step(name: str) -> torch.Tensor:
+            return tensordict.get(("next", *_tuple(self.keys[name]))).squeeze(-1)
+
+        target = n_step_target(
+            step("reward"),
+            next_value.squeeze(-1),
+            step("done"),
+            step("terminated"),
+            gamma=self.gamma,
+            n_steps=self.n_steps,
+        )
+        return target.unsqueeze(-1)
 
 
 def _unmask_padding(action_mask: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor | None:
@@ -357,17 +454,23 @@ class DCGLoss(LossModule):
             self._set_in_keys()
         return self._in_keys
 
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
-        """Sets the value estimator: TD(0) (default), TD(1) or TD(lambda); e.g. ``gamma=0.99``."""
+    def make_value_estimator(self, value_type: ValueEstimators | str | None = None, **hyperparams) -> None:
+        """Sets the value estimator: TD(0) (default), TD(1), TD(lambda) (``lmbda=...``) or
+        ``"nstep"`` (``n_steps=n``, :func:`n_step_target`); e.g. ``gamma=0.99``."""
         if value_type is None:
             value_type = self.default_value_estimator
+        if value_type == "nstep":
+            self.value_type = value_type
+            self._value_estimator = NStepEstimator(**{"gamma": 0.99, **hyperparams})
+            self._forward_value_estimator_keys()
+            return
         classes = {
             ValueEstimators.TD0: TD0Estimator,
             ValueEstimators.TD1: TD1Estimator,
             ValueEstimators.TDLambda: TDLambdaEstimator,
         }
         if value_type not in classes:
-            raise ValueError(f"value_type={value_type!r}; expected one of {list(classes)}")
+            raise ValueError(f"value_type={value_type!r}; expected one of {[*classes, 'nstep']}")
         self.value_type = value_type
         hp = {**default_value_kwargs(value_type), **hyperparams}
         # The bootstrap value comes from max-plus (passed as next_value), not from a value network.
