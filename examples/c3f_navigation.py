@@ -71,7 +71,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 
 from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
-from c3f.meta import DCGConfig, DCGMethod, MetaLearner, MetaRates  # noqa: E402
+from c3f.envs.navigation.policies import reference_returns  # noqa: E402
+from c3f.evaluation import bootstrap_ci, normalised_score  # noqa: E402
+from c3f.meta import DCGMethod, MetaLearner, MetaRates  # noqa: E402
+from c3f.meta.presets import navigation_dcg_config  # noqa: E402
 
 METHODS = ("C3F", "DCG-transfer")
 
@@ -89,18 +92,17 @@ class Config:
     eval_episodes: int = 1  # greedy episodes per evaluation
     max_steps: int = 20  # episode length override for every task (0: the tasks' own, 100)
     hidden_size: int = 16  # DCG GRU size (paper: 64)
-    batch_episodes: int = 2  # episodes per gradient step, also the MAML support / query batch
-    buffer_episodes: int = 500
-    target_update_episodes: int = 200
+    # The other DCG settings are the ones the learning study chose (c3f.meta.presets, which says
+    # why); these flags are the budget-dependent ones.
+    batch_episodes: int = 16  # episodes per gradient step
+    meta_batch_episodes: int = (
+        8  # episodes of each MAML support and query batch (both fit a sub-task's buffer)
+    )
+    episodes_per_poll: int = 10  # episodes collected at once (one batched env); divides every episode count
+    updates_per_episode: int = 4  # gradient steps per collected episode
     eps_anneal_steps: int = 300  # env steps of the linear epsilon schedule, 1 -> 0.05 (every training run)
     fine_tune_eps_start: float = 0.3  # meta-test fine-tuning (both methods) starts from this epsilon
     fine_tune_eps_anneal_steps: int = 150  # ... and anneals it to 0.05 over this many env steps
-    lr: float = 5e-4  # RMSprop rate of the DCG runs
-    # DCG learns from (r - R_0 / N_max) * reward_scale: eq. (6) pays every step R_0 / N_max (50 at
-    # paper scale) whatever the robots do; left in, the Q-values spend the short budget learning that
-    # offset (measured on task I, 200 episodes: greedy return 3497 raw vs 3818 normalised, random-init
-    # greedy 3700). Returns in the table are the env's.
-    reward_scale: float = 0.1
     # Meta-update rates; MAML gradients are norm-clipped at 10 (MetaLearner's max_grad_norm), so
     # a step of eq. (4) moves theta by at most alpha * 10, one of eq. (5) by beta * 10 per task.
     # Chosen on seed 0 of sequence 1 at paper scale among beta_u in {0.05, 0.01, 0.002}: the greedy
@@ -129,11 +131,11 @@ PAPER = dict(
     eval_episodes=5,
     max_steps=100,
     hidden_size=64,
-    batch_episodes=32,
+    meta_batch_episodes=16,
     # The reference's 50k-step schedule would end after 500 episodes, past the 200 of a sub-task:
-    # here epsilon reaches 0.05 after 100 episodes of each meta-training run and after 50 of the
+    # here epsilon reaches 0.05 after 50 episodes of each meta-training run and after 50 of the
     # meta-test fine-tuning.
-    eps_anneal_steps=10_000,
+    eps_anneal_steps=5_000,
     fine_tune_eps_anneal_steps=5_000,
     checkpoint_every=50,
 )
@@ -152,7 +154,14 @@ def parse_config(argv: list[str] | None = None) -> Config:
     cfg = dataclasses.replace(base, **given)
     if cfg.sequence not in (1, 2, 3, 4):
         parser.error(f"--sequence {cfg.sequence}; expected 1..4")
-    for name in ("jobs", "workers", "threads", "checkpoint_every", "bootstrap_resamples"):
+    for name in (
+        "jobs",
+        "workers",
+        "threads",
+        "checkpoint_every",
+        "bootstrap_resamples",
+        "episodes_per_poll",
+    ):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
     try:
@@ -161,6 +170,12 @@ def parse_config(argv: list[str] | None = None) -> Config:
         parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
     if not seeds or min(seeds) < 0:
         parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
+    for name in ("meta_train_episodes", "meta_test_episodes", "eval_every"):
+        if getattr(cfg, name) % cfg.episodes_per_poll:
+            parser.error(
+                f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
+                f"--episodes-per-poll {cfg.episodes_per_poll}"
+            )
     if not 0 <= cfg.fine_tune_eps_start <= 1:
         parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
     return cfg
@@ -188,14 +203,12 @@ def make_sequence(cfg: Config):
 def make_method(cfg: Config, fine_tune: bool = False) -> DCGMethod:
     """DCG for the training runs, or (``fine_tune``) for the meta-test fine-tuning of both methods."""
     task = make_sequence(cfg).test_task  # all tasks of a sequence share R_0 and N_max
-    config = DCGConfig(
-        reward_scale=cfg.reward_scale,
-        reward_loc=-cfg.reward_scale * task.config.reward_base / task.config.max_steps,
+    config = navigation_dcg_config(
+        task.config,
         hidden_size=cfg.hidden_size,
-        lr=cfg.lr,
         batch_episodes=cfg.batch_episodes,
-        buffer_episodes=cfg.buffer_episodes,
-        target_update_episodes=cfg.target_update_episodes,
+        episodes_per_poll=cfg.episodes_per_poll,
+        updates_per_episode=cfg.updates_per_episode,
         eps_anneal_steps=cfg.eps_anneal_steps,
     )
     if fine_tune:
@@ -224,6 +237,8 @@ def make_learner(cfg: Config, seed: int, method: str) -> MetaLearner:
         rates=MetaRates(alpha=cfg.alpha, beta_utility=cfg.beta_utility, beta_payoff=cfg.beta_payoff),
         meta_train_episodes=cfg.meta_train_episodes,
         meta_test_episodes=cfg.meta_test_episodes,
+        support_batch_episodes=cfg.meta_batch_episodes,
+        query_batch_episodes=cfg.meta_batch_episodes,
         eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes,
         fine_tune_method=make_method(cfg, fine_tune=True),
@@ -247,29 +262,30 @@ def _summary(train_results, test: dict) -> dict:
 
 
 def run_seed(cfg: Config, seed: int) -> dict[str, dict]:
-    """Both methods for one seed: ``{method: {"act", "returns", "eval_at", "eval_returns", "eval_params"}}``."""
+    """Both methods for one seed: ``{method: {"act", "returns", "eval_at", "eval_returns",
+    "eval_params"}, "references": {"stop", "scripted"}}``; the references are the mean returns of the
+    stop and scripted policies on the greedy evaluation's worlds (the same for both methods)."""
     torch.set_num_threads(cfg.threads)
-    result = make_learner(cfg, seed, "C3F").run()
+    learner = make_learner(cfg, seed, "C3F")
+    result = learner.run()
     transfer = make_learner(cfg, seed, "DCG-transfer").sequential_transfer()
+    refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
     return {
         "C3F": _summary(result.train_results, result.meta_test),
         "DCG-transfer": _summary(transfer["train_results"], transfer["test"]),
+        "references": {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")},
+        # the untrained network (the meta-training runs' common init) on the same worlds
+        "init_return": float(np.mean(learner.evaluate(learner.initial_params()))),
     }
 
 
+def normalised(result: dict, method: str) -> np.ndarray:
+    """The greedy evaluations of ``method`` in one seed's result, normalised (0 stop, 1 scripted)."""
+    refs = result["references"]
+    return normalised_score(np.array(result[method]["eval_returns"]), refs["stop"], refs["scripted"])
+
+
 # -- statistics, table and figures ----------------------------------------------------------------
-def bootstrap_ci(
-    values: np.ndarray, resamples: int, level: float = 0.95, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over axis 0 (seeds) and its percentile-bootstrap interval; ``values`` is ``[S, ...]``."""
-    values = np.asarray(values, dtype=float)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(values), size=(resamples, len(values)))
-    means = values[idx].mean(axis=1)
-    tail = 100 * (1 - level) / 2
-    return values.mean(axis=0), np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
-
-
 def checkpoints(n_episodes: int) -> list[int]:
     """The reported meta-test episodes: 50/100/150 for the paper's 150, else ~1/3, 2/3, 3/3."""
     return sorted({max(1, round(n_episodes * k / 3)) for k in (1, 2, 3)})
@@ -284,11 +300,15 @@ def make_table(cfg: Config, results: list[dict]) -> tuple[list[str], list[list[s
     points = checkpoints(cfg.meta_test_episodes)
     eval_at = results[0]["C3F"]["eval_at"]
     greedy_points = sorted({eval_at[nearest_eval(eval_at, p)] for p in points})
+    # the normalised score also before fine-tuning (ep 0) and of the untrained network (init)
+    score_points = sorted({0, *greedy_points})
     header = [
         "method",
         "ACT(s)",
         *[f"return @ ep {p}" for p in points],
         *[f"greedy @ ep {p}" for p in greedy_points],
+        "normalised @ init",
+        *[f"normalised @ ep {p}" for p in score_points],
     ]
     rows = []
     for method in METHODS:
@@ -297,9 +317,16 @@ def make_table(cfg: Config, results: list[dict]) -> tuple[list[str], list[list[s
         greedy = np.array([r[method]["eval_returns"] for r in results])  # [S, evaluations]
         columns = [act, *[returns[:, p - 1] for p in points]]
         columns += [greedy[:, eval_at.index(p)] for p in greedy_points]
+        scores = np.stack([normalised(r, method) for r in results])  # [S, evaluations]
+        refs = [r["references"] for r in results]
+        init = [
+            normalised_score(r["init_return"], f["stop"], f["scripted"])
+            for r, f in zip(results, refs, strict=True)
+        ]
+        columns += [np.array(init), *[scores[:, eval_at.index(p)] for p in score_points]]
         cells = [method]
         for values in columns:
-            mean, lo, hi = bootstrap_ci(values, cfg.bootstrap_resamples)
+            mean, lo, hi = bootstrap_ci(values, n_resamples=cfg.bootstrap_resamples)
             cells.append(f"{mean:.3f} [{lo:.3f}, {hi:.3f}]")
         rows.append(cells)
     return header, rows
@@ -318,7 +345,11 @@ def write_table(cfg: Config, header: list[str], rows: list[list[str]], outdir: P
         "Mean [95% percentile-bootstrap CI over seeds]; ACT(s) = mean wall time per meta-training episode "
         "(collection + learning); 'return' = the meta-test training return of that episode (epsilon-greedy, "
         f"epsilon from {cfg.fine_tune_eps_start} to 0.05 over {cfg.fine_tune_eps_anneal_steps} steps); "
-        f"'greedy' = the mean return of {cfg.eval_episodes} greedy episode(s) after that many meta-test episodes."
+        f"'greedy' = the mean return of {cfg.eval_episodes} greedy episode(s) after that many meta-test episodes; "
+        "'normalised' = (greedy - stop) / (scripted - stop) with the stop and scripted reference policies "
+        "(c3f.envs.navigation.policies) on the same worlds: 0 = the robots stand still, 1 = the heuristic; "
+        "'init' = the untrained network (the meta-training runs' common random init), 'ep 0' = the policy "
+        "the fine-tuning starts from (C3F: the meta policy; DCG-transfer: the last sub-task's policy)."
     )
     if n == 1:
         note += " With one seed the CI collapses to the point."
@@ -335,21 +366,34 @@ def write_table(cfg: Config, header: list[str], rows: list[list[str]], outdir: P
 
 
 def plot_learning_curve(cfg: Config, results: list[dict], path: Path) -> None:
-    fig = Figure(figsize=(6, 4))
+    """Left: the meta-test training return per episode; right: the greedy normalised score at every
+    evaluation (0 = stop, 1 = scripted); mean over seeds with the bootstrap band, one line per method."""
+    fig = Figure(figsize=(11, 4))
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
+    raw, norm = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     episodes = np.arange(1, cfg.meta_test_episodes + 1)
+    eval_at = results[0]["C3F"]["eval_at"]
     for method in METHODS:
         returns = np.array([r[method]["returns"] for r in results])
-        mean, lo, hi = bootstrap_ci(returns, cfg.bootstrap_resamples)
-        ax.plot(episodes, mean, label=method)
-        ax.fill_between(episodes, lo, hi, alpha=0.25)
-    ax.set_xlabel("meta-test episode")
-    ax.set_ylabel("training return")
-    ax.set_title(
+        mean, lo, hi = bootstrap_ci(returns, n_resamples=cfg.bootstrap_resamples)
+        raw.plot(episodes, mean, label=method)
+        raw.fill_between(episodes, lo, hi, alpha=0.25)
+        scores = np.stack([normalised(r, method) for r in results])
+        mean, lo, hi = bootstrap_ci(scores, n_resamples=cfg.bootstrap_resamples)
+        norm.plot(eval_at, mean, marker="o", label=method)
+        norm.fill_between(eval_at, lo, hi, alpha=0.25)
+    raw.set_xlabel("meta-test episode")
+    raw.set_ylabel("training return (epsilon-greedy)")
+    norm.set_xlabel("meta-test episodes before the evaluation")
+    norm.set_ylabel("greedy normalised score (stop 0, scripted 1)")
+    for ax in (norm,):
+        ax.axhline(0.0, color="grey", linestyle=":", linewidth=1)
+        ax.axhline(1.0, color="grey", linestyle="--", linewidth=1)
+    fig.suptitle(
         f"Navigation sequence {cfg.sequence}: mean over {len(results)} seed(s), 95% bootstrap CI", fontsize=10
     )
-    ax.legend()
+    raw.legend()
+    norm.legend()
     fig.tight_layout()
     fig.savefig(path)
 

@@ -18,8 +18,19 @@ CELL = re.compile(r"^(-?[\d.]+(?:e[-+]?\d+)?) \[(-?[\d.]+(?:e[-+]?\d+)?), (-?[\d
 
 TINY = [
     *("--meta-train-episodes", "3", "--meta-test-episodes", "3"),
-    *("--eval-every", "3", "--max-steps", "5", "--hidden-size", "8", "--batch-episodes", "1"),
-    *("--bootstrap-resamples", "200"),
+    *(
+        "--eval-every",
+        "3",
+        "--max-steps",
+        "5",
+        "--hidden-size",
+        "8",
+        "--batch-episodes",
+        "1",
+        "--meta-batch-episodes",
+        "1",
+    ),
+    *("--episodes-per-poll", "1", "--updates-per-episode", "1", "--bootstrap-resamples", "200"),
 ]
 
 
@@ -36,7 +47,19 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
     args = [
         *("--seeds", "0", "--meta-train-episodes", "3", "--meta-test-episodes", "3"),
-        *("--eval-every", "3", "--max-steps", "5", "--hidden-size", "8", "--batch-episodes", "1"),
+        *(
+            "--eval-every",
+            "3",
+            "--max-steps",
+            "5",
+            "--hidden-size",
+            "8",
+            "--batch-episodes",
+            "1",
+            "--meta-batch-episodes",
+            "1",
+        ),
+        *("--episodes-per-poll", "1", "--updates-per-episode", "1"),
         *("--bootstrap-resamples", "200", "--outdir", str(tmp_path)),
     ]
     result = subprocess.run(
@@ -60,6 +83,7 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
     assert rows[0] == [
         *("method", "ACT(s)", "return @ ep 1", "return @ ep 2", "return @ ep 3"),
         *("greedy @ ep 0", "greedy @ ep 3"),
+        *("normalised @ init", "normalised @ ep 0", "normalised @ ep 3"),
     ]
     assert [r[0] for r in rows[1:]] == ["C3F", "DCG-transfer"]
     for row in rows[1:]:
@@ -105,6 +129,10 @@ def _recipe():
         (["--seeds", "-1"], "--seeds '-1'; expected comma-separated ints >= 0"),
         (["--sequence", "5"], "--sequence 5; expected 1..4"),
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in"),
+        (
+            ["--meta-train-episodes", "25"],
+            "--meta-train-episodes 25; expected a multiple of --episodes-per-poll 10",
+        ),
     ],
 )
 def test_bad_flags_are_refused_with_the_flag_and_its_value(argv, message, capsys):

@@ -468,6 +468,12 @@ class MetaLearner:
         return MetaTask(batch[:n_support], batch[n_support:])
 
     # -- phase 3 ----------------------------------------------------------------------------------
+    @property
+    def eval_seeds(self) -> list[int]:
+        """The env seeds of the greedy evaluation episodes (:meth:`evaluate`), e.g. to roll reference
+        policies out on the same worlds."""
+        return [episode_seed(derive_seed(self.seed, _EVAL), j) for j in range(self.eval_episodes)]
+
     def evaluate(self, params: TensorDictBase, task: Any | None = None) -> list[float]:
         """Greedy returns of ``params`` on ``eval_episodes`` fresh envs of ``task`` (default: the test task).
 
@@ -476,6 +482,7 @@ class MetaLearner:
         """
         task = self.test_task if task is None else task
         returns = []
+        seeds = self.eval_seeds
         with _seeded(derive_seed(self.seed, _EVAL)):
             env = _make_env(task)
             limit = episode_limit(env, task)
@@ -483,8 +490,8 @@ class MetaLearner:
             parts.loss.value_network_params.data.update_(params.detach())
             env = parts.acting_env(env, limit)
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-                for j in range(self.eval_episodes):
-                    env.set_seed(episode_seed(derive_seed(self.seed, _EVAL), j), static_seed=True)
+                for env_seed in seeds:
+                    env.set_seed(env_seed, static_seed=True)
                     rollout = env.rollout(limit, parts.actor, break_when_any_done=True)
                     returns.append(float(rollout["next", "reward"].sum()))
             env.close()

@@ -4,12 +4,14 @@ fine-tuning and the sequential-transfer baseline.
 * :class:`DCGConfig`: the DCG hyper-parameters (defaults: the reference's, ``dcg.md`` section 3).
 * :class:`DCGMethod`: the "policy + loss + target updater factory" of an algorithm:
   :meth:`DCGMethod.build` returns the :class:`Components` for an env.
-* :class:`SubTaskTrainer`: a TorchRL loop -- ``Collector`` yielding one whole episode per iteration,
-  a replay buffer of padded episodes, one gradient step per episode, hard target copies, linear
+* :class:`SubTaskTrainer`: a TorchRL loop -- ``Collector`` yielding ``episodes_per_poll`` whole
+  episodes per iteration from one batched env, a replay buffer of padded episodes,
+  ``updates_per_episode`` gradient steps per episode, hard or Polyak target updates, linear
   epsilon -- with atomic, resumable checkpoints; :meth:`SubTaskTrainer.run` returns a
   :class:`RunResult`.
+* :func:`greedy_returns`: the greedy policy's returns on fixed evaluation worlds.
 
-Determinism: the env is re-seeded before every episode with a seed derived from ``(seed, episode)``
+Determinism: the env is re-seeded before every poll with a seed derived from ``(seed, episode)``
 and the torch global RNG (parameter init, exploration, replay sampling) is checkpointed, so a run
 killed at any point and restarted ends with bit-identical parameters to an uninterrupted one.
 
@@ -472,13 +474,18 @@ def greedy_returns(
 class SubTaskTrainer:
     """One DCG training run on one sub-task (or jointly on several), resumable from its checkpoint.
 
-    Per episode ``e``: ``env.set_seed(episode_seed(seed, e))``, a TorchRL ``Collector``
-    (``trajs_per_batch=1, traj_format="padded", reset_at_each_iter=True``) yields the whole episode,
-    which is zero-padded to the episode limit ``T`` and stored as one ``[T]`` item (the keys of
-    ``loss.in_keys``, ``("collector", "mask")`` and ``("next", "truncated")``); epsilon anneals by
-    the episode's steps; once ``batch_episodes`` episodes are stored, one gradient step on
-    ``[batch_episodes, T]`` (grad-norm clipped); the target updater steps once per episode (a hard
-    copy every ``target_update_episodes`` episodes).
+    Per poll of ``k = episodes_per_poll`` episodes starting at episode ``e``:
+    ``env.set_seed(episode_seed(seed, e))`` on the env of ``k`` worlds (world ``i`` is seeded
+    ``episode_seed(seed, e) + i``: the poll equals ``k`` one-world episodes on those seeds), a
+    TorchRL ``Collector`` (``trajs_per_batch=k, traj_format="padded", reset_at_each_iter=True``)
+    yields the ``k`` whole episodes, each zero-padded to the episode limit ``T`` and stored as one
+    ``[T]`` item (the keys of ``loss.in_keys``, ``("collector", "mask")`` and
+    ``("next", "truncated")``; the reward as the learning signal: shaped, scaled, shifted); epsilon
+    anneals by the poll's steps; once ``batch_episodes`` episodes are stored, ``k *
+    updates_per_episode`` gradient steps on ``[batch_episodes, T]`` (grad-norm clipped; Polyak
+    targets step after each); hard targets step once per episode (a copy every
+    ``target_update_episodes`` episodes). Every episode's metrics row carries its poll's means of
+    the loss, TD error, Q-value and gradient norm.
 
     Given a sequence of tasks, one network is trained on all of them (the ``multitask`` ablation of
     the meta-learner): episode ``e`` is collected on task ``e % len(tasks)`` (one ``Collector`` per
@@ -491,11 +498,13 @@ class SubTaskTrainer:
         method: the :class:`DCGMethod`.
 
     Keyword Args:
-        episodes: training episodes in total (a resumed run continues up to this count).
+        episodes: training episodes in total, a multiple of ``episodes_per_poll`` (a resumed run
+            continues up to this count).
         seed: the run's seed (parameter init, exploration, replay sampling, env seeds).
         checkpoint_path: where to write the checkpoint (None: no checkpoints). If the file exists,
             :meth:`run` resumes from it.
-        checkpoint_every: episodes between checkpoints (the final episode is always saved).
+        checkpoint_every: episodes between checkpoints, written after the poll that reaches a
+            multiple of it (the final episode is always saved).
         init_params: value-network parameters loaded (online and target) instead of the random
             init, e.g. the meta policy for meta-testing.
         episode_limit: the episode length bound ``T``: episodes are truncated there (torchrl's

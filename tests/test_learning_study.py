@@ -1,0 +1,112 @@
+"""The learning study recipe (``examples/learning_study.py``): a tiny run end to end, its resume, and
+(slow) the learning test on one robot / one target that fails when learning breaks."""
+
+import csv
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from c3f.envs import make_task
+from c3f.envs.navigation.policies import reference_returns
+from c3f.evaluation import normalised_score
+from c3f.meta import DCGMethod, SubTaskTrainer, greedy_returns
+from c3f.meta.presets import navigation_dcg_config
+
+ROOT = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+TINY = [
+    *("--tasks", "1x1,2x2", "--methods", "dcg,vdn-graph", "--seeds", "0,1"),
+    *("--episodes", "20", "--eval-every", "10", "--max-steps", "25", "--hidden-size", "8"),
+    *("--eval-worlds", "4", "--bootstrap-resamples", "200"),
+]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "learning_study.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+
+
+def test_tiny_study_writes_report_csv_and_figures_and_resumes(tmp_path):
+    result = _run(*TINY, "--outdir", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    md = (tmp_path / "study.md").read_text()
+    for task in ("1x1", "2x2"):
+        assert f"| {task} | dcg |" in md and f"| {task} | vdn-graph |" in md
+    assert "Goals (issue 9" in md and md.splitlines()[0] in result.stdout
+    for png in ("study.png", "study_trajectories.png"):
+        assert (tmp_path / png).read_bytes()[:8] == PNG_MAGIC
+
+    with open(tmp_path / "study.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 2 * 2 * 3  # tasks x methods x seeds x evaluations (0, 10, 20)
+    # the normalised column is (raw - stop) / (scripted - stop) with the references on the same worlds
+    task = make_task("navigation", "1x1")
+    task = dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=25))
+    refs = reference_returns(task, episodes=4, seed=12345)
+    for row in rows:
+        if row["task"] == "1x1":
+            expected = normalised_score(float(row["greedy_return"]), refs["stop"], refs["scripted"])
+            assert float(row["normalised"]) == pytest.approx(expected, abs=1e-3)
+    assert {r["episode"] for r in rows} == {"0", "10", "20"}
+
+    # a rerun reuses the finished runs: same numbers, much faster
+    again = _run(*TINY, "--outdir", str(tmp_path))
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (tmp_path / "study.md").read_text() == md
+
+
+def test_tiny_anchor_run(tmp_path):
+    # the anchor's batches are 16 worlds x 25 steps: evaluations every 16 episodes of 25 steps
+    args = [
+        "--tasks",
+        "1x1",
+        "--methods",
+        "anchor-vdn",
+        "--seeds",
+        "0",
+        "--episodes",
+        "32",
+        "--eval-every",
+        "16",
+    ]
+    result = _run(*args, "--max-steps", "25", "--eval-worlds", "4", "--outdir", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    md = (tmp_path / "study.md").read_text()
+    assert "| 1x1 | anchor-vdn |" in md
+    assert not (tmp_path / "study_trajectories.png").exists()  # only drawn for dcg
+
+
+def test_bad_flags_name_the_flag():
+    for args, flag in [
+        (["--methods", "dcg,qmix"], "--methods"),
+        (["--episodes", "30", "--eval-every", "20"], "--episodes"),
+        (["--episodes", "30", "--eval-every", "15"], "--eval-every"),  # not a multiple of the poll
+        (["--methods", "anchor-vdn", "--episodes", "30", "--eval-every", "10"], "--eval-every"),
+        (["--tasks", "IX"], "--tasks"),
+        (["--seeds", "-1"], "--seeds"),
+    ]:
+        result = _run(*args)
+        assert result.returncode == 2 and flag in result.stderr, (args, result.stderr[-500:])
+
+
+@pytest.mark.slow
+def test_dcg_learns_one_robot_one_target():
+    """1 robot / 1 target with the chosen settings: the greedy policy, on fixed worlds, moves from
+    below standing still (the random init drives into a wall) to most of the scripted heuristic's
+    score within 200 episodes. Breaking the learning signal, the loss or the trainer fails this."""
+    task = make_task("navigation", "1x1")
+    method = DCGMethod(navigation_dcg_config(task.config, hidden_size=32))
+    result = SubTaskTrainer(task, method, episodes=200, seed=0).run()
+    refs = reference_returns(task, episodes=16, seed=12345)
+    score = normalised_score(np.mean(greedy_returns(method, result.params, task, worlds=16, seed=12345)),
+                             refs["stop"], refs["scripted"])  # fmt: skip
+    assert score >= 0.8, score
