@@ -2,19 +2,26 @@
 
 For each meta-training sub-task of navigation sequence 1 (tasks I, II, III: 5 robots, 100-step
 episodes) it runs the DCG training run of C3F's meta-training phase -- ``SubTaskTrainer`` at paper
-scale (GRU 64, batches of 32 whole episodes, one gradient step per episode once 32 are stored) --
-and reads the wall time of every episode (collection + learning, the ``time_s`` the recipe's ACT
-averages). In the same run, as the baseline, the same TorchRL ``Collector`` set-up collects
-episodes with a uniformly random policy: the cost of the env and the collector alone, the floor
-under any learner's collection.
+scale (GRU 64) -- with two settings and reads the wall time of every episode (collection +
+learning, the ``time_s`` the recipe's ACT averages):
 
-Rows:
+* "reference": the DCG reference's use of the budget (one episode per poll, one gradient step on
+  32 whole episodes per episode once 32 are stored);
+* "chosen": the settings of ``c3f.meta.presets.navigation_dcg_config`` that the learning study chose
+  (10 episodes per poll from one batched env, 4 gradient steps on 16 episodes per episode once 16
+  are stored).
+
+In the same run, as the baseline, the same TorchRL ``Collector`` set-up collects episodes with a
+uniformly random policy: the cost of the env and the collector alone, the floor under any learner's
+collection.
+
+Rows, per setting:
 
 * "random policy, collection": the baseline, s per 100-step episode;
-* "DCG, collection only": episodes 2-31 of a run (no update yet; the first is left out as warm-up);
-* "DCG, collection + update": episodes 32 on, one gradient step on [32, 100] each;
-* "DCG, ACT over 200 episodes": ``(31 * collection + 169 * (collection + update)) / 200``, the mean a
-  200-episode meta-training run of the paper has.
+* "collection only": the episodes before learning starts (the first poll left out as warm-up);
+* "collection + update": the episodes from the first update on;
+* "ACT over 200 episodes": ``(w * collection + (200 - w) * (collection + update)) / 200`` with ``w``
+  the episodes before learning starts: the mean a 200-episode meta-training run of the paper has.
 
 Anchor: the paper's Table I reports 31-44 s per episode (Webots). Goal of the issue: <= 0.3 s on 2
 CPU cores. Run: ``python benchmarks/bench_act.py [--episodes 48] [--threads 1,2]`` (on a quiet
@@ -35,6 +42,7 @@ from torchrl.envs.utils import RandomPolicy
 
 from c3f.envs import task_sequence
 from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer
+from c3f.meta.presets import navigation_dcg_config
 
 WARM_UP = 31  # episodes before the buffer holds batch_episodes = 32
 
@@ -64,17 +72,27 @@ def random_policy_episode_s(task, episodes: int) -> float:
     return float(np.mean(times))
 
 
-def dcg_episode_s(task, episodes: int, seed: int) -> tuple[float, float]:
-    """(collection-only, collection + update) mean episode wall times of a paper-scale DCG run."""
-    method = DCGMethod(DCGConfig(hidden_size=64, batch_episodes=32, eps_anneal_steps=10_000))
-    result = SubTaskTrainer(task, method, episodes=episodes, seed=seed).run()
+def settings(name: str, task) -> DCGConfig:
+    if name == "reference":
+        return DCGConfig(hidden_size=64, batch_episodes=32, eps_anneal_steps=10_000)
+    return navigation_dcg_config(task.config, hidden_size=64)
+
+
+def dcg_episode_s(config: DCGConfig, task, episodes: int, seed: int) -> tuple[float, float, int]:
+    """(collection-only, collection + update) mean episode wall times of a paper-scale DCG run, and
+    the number of episodes before its first update."""
+    episodes -= episodes % config.episodes_per_poll
+    result = SubTaskTrainer(task, DCGMethod(config), episodes=episodes, seed=seed).run()
     times = [m["time_s"] for m in result.episode_metrics]
-    return float(np.mean(times[1:WARM_UP])), float(np.mean(times[WARM_UP:]))
+    warm_up = next(i for i, m in enumerate(result.episode_metrics) if m["loss"] == m["loss"])
+    # the first poll (collector and env warm-up) is left out of the collection-only mean
+    return float(np.mean(times[config.episodes_per_poll : warm_up])), float(np.mean(times[warm_up:])), warm_up
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=48, help="episodes per run (>= 33)")
+    parser.add_argument("--settings", default="reference,chosen", help="comma-separated: reference, chosen")
     parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
     args = parser.parse_args()
     if args.episodes <= WARM_UP + 1:
@@ -85,26 +103,31 @@ def main() -> None:
         thread_counts = []
     if not thread_counts or min(thread_counts) < 1:
         parser.error(f"--threads {args.threads!r}; expected comma-separated ints >= 1, e.g. 1,2")
+    chosen = [s for s in args.settings.split(",") if s]
+    if not chosen or any(s not in ("reference", "chosen") for s in chosen):
+        parser.error(f"--settings {args.settings!r}; expected comma-separated names from reference, chosen")
     tasks = task_sequence("navigation", 1).train_tasks
     rows = []
     for threads in thread_counts:
         torch.set_num_threads(threads)
         print(machine_description())
         random_s = [random_policy_episode_s(task, 20) for task in tasks]
-        dcg = [dcg_episode_s(task, args.episodes, seed=i) for i, task in enumerate(tasks)]
-        collect = float(np.mean([c for c, _ in dcg]))
-        update = float(np.mean([u for _, u in dcg]))
-        act = (WARM_UP * collect + (200 - WARM_UP) * update) / 200
-        base = float(np.mean(random_s))
-        rows += [
-            (threads, "random policy, collection (baseline)", base),
-            (threads, "DCG, collection only", collect),
-            (threads, "DCG, collection + update", update),
-            (threads, "DCG, ACT over 200 episodes", act),
-        ]
-    print(
-        "\nNavigation sequence 1 (tasks I, II, III), 5 robots, 100-step episodes, GRU 64, batch 32 episodes"
-    )
+        rows.append((threads, "random policy, collection (baseline)", float(np.mean(random_s))))
+        for name in chosen:
+            dcg = [
+                dcg_episode_s(settings(name, task), task, args.episodes, seed=i)
+                for i, task in enumerate(tasks)
+            ]
+            collect = float(np.mean([c for c, _, _ in dcg]))
+            update = float(np.mean([u for _, u, _ in dcg]))
+            warm_up = dcg[0][2]
+            act = (warm_up * collect + (200 - warm_up) * update) / 200
+            rows += [
+                (threads, f"DCG {name}, collection only", collect),
+                (threads, f"DCG {name}, collection + update", update),
+                (threads, f"DCG {name}, ACT over 200 episodes", act),
+            ]
+    print("\nNavigation sequence 1 (tasks I, II, III), 5 robots, 100-step episodes, GRU 64")
     print("| torch threads | what | s / episode | x random-policy collection | vs paper ACT 31-44 s |")
     print("|---|---|---|---|---|")
     baseline = {t: s for t, what, s in rows if what.startswith("random")}
