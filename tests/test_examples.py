@@ -1,5 +1,6 @@
 """Smoke runs of the example recipes, in subprocesses, as a user would run them."""
 
+import math
 import re
 import subprocess
 import sys
@@ -27,3 +28,17 @@ def test_dcg_climbing_game_demo_learns_the_optimum_and_shows_vdn_failing():
     assert dcg and vdn, out
     assert dcg.groups()[:2] == ("0", "0") and abs(float(dcg.group(3)) - 11) < 1.0
     assert vdn.groups() == ("2", "2")
+
+
+def test_diagnose_dcg_tiny_run_prints_scores_and_overestimation(tmp_path):
+    args = ["--task", "1x1", "--variants", "before,chosen", "--episodes", "20", "--eval-every", "10"]
+    out = _run("diagnose_dcg.py", *args, "--max-steps", "20", "--hidden-size", "8", "--outdir", str(tmp_path))
+    rows = re.findall(r"^\| (before|chosen) \| (.*) \|$", out, re.M)
+    assert [name for name, _ in rows] == ["before", "chosen"], out
+    for _, cells in rows:
+        values = [float(v) for v in cells.split(" | ")]
+        assert len(values) == 3 + 2  # scores at 0, 10, 20; Q; MC return
+        # the signal has eq. (6)'s constant removed: the Monte-Carlo return is progress minus collisions
+        assert all(math.isfinite(v) for v in values) and abs(values[-1]) < 50, values
+    # both start from the same init (seed 0): the same score before training
+    assert rows[0][1].split(" | ")[0] == rows[1][1].split(" | ")[0]
