@@ -8,8 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
+
+from c3f.envs.navigation.policies import reference_returns
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -94,6 +97,15 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
             assert all(math.isfinite(v) for v in (mean, lo, hi))
             assert lo == mean == hi  # one seed: the CI collapses
         assert float(CELL.match(row[1]).group(1)) > 0  # ACT is a positive wall time
+        # normalised = (greedy - stop) / (scripted - stop), the references on the evaluation's worlds
+        recipe = _recipe()
+        cfg = recipe.parse_config(args)
+        learner = recipe.make_learner(cfg, 0, "C3F")
+        refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
+        stop, scripted = (np.mean([r[k] for r in refs]) for k in ("stop", "scripted"))
+        for greedy, score in ((row[5], row[8]), (row[6], row[9])):
+            expected = (float(CELL.match(greedy).group(1)) - stop) / (scripted - stop)
+            assert float(CELL.match(score).group(1)) == pytest.approx(expected, abs=2e-3)
 
     for name in ("learning_curve.png", "trajectories.png"):
         path = tmp_path / name
