@@ -341,6 +341,12 @@ class MetaLearner:
         for step, value in zip(steps, values, strict=True):
             self._loggers[phase].log_scalar(name, float(value), step=int(step))
 
+    def _log_run(self, phase: str, prefix: str, result: RunResult) -> None:
+        """Per episode: return, epsilon and the learning metrics (loss, TD error, Q-value, gradient
+        norm; NaN before learning starts)."""
+        for key in ("return", "epsilon", "loss", "td_error_abs", "q_value", "grad_norm"):
+            self._log(phase, prefix + key, [m[key] for m in result.episode_metrics])
+
     def _trainer_kwargs(
         self, task: Any, episodes: int, seed: int, path: Path | None, init=None, method=None
     ) -> dict[str, Any]:
@@ -385,7 +391,7 @@ class MetaLearner:
                 init,
             )
             result = self._train(f"meta-train jointly on {len(tasks)} tasks", **kwargs)
-            self._log("meta_train", "joint/return", result.episode_returns)
+            self._log_run("meta_train", "joint/", result)
             return [result]
         with contextlib.ExitStack() as stack:
             jobs = []
@@ -403,7 +409,7 @@ class MetaLearner:
                 result = self._train(
                     f"meta-train {i + 1}/{len(jobs)} {_task_name(kwargs['task_or_env_factory'])}", **kwargs
                 )
-                self._log("meta_train", f"task{i}/return", result.episode_returns)
+                self._log_run("meta_train", f"task{i}/", result)
                 results.append(result)
         return results
 
@@ -531,7 +537,7 @@ class MetaLearner:
                 )
                 result = SubTaskTrainer(**kwargs).run()
         eval_at, eval_returns = list(evals["eval_at"]), [list(r) for r in evals["eval_returns_all"]]
-        self._log(name, "return", result.episode_returns)
+        self._log_run(name, "", result)
         self._log(name, "eval_return", [float(np.mean(r)) for r in eval_returns], eval_at)
         return {
             "params": result.params,
@@ -586,7 +592,7 @@ class MetaLearner:
                     init=init,
                 )
                 result = self._train(f"transfer {i + 1}/{len(self.train_tasks)} {_task_name(task)}", **kwargs)
-                self._log("transfer_train", f"task{i}/return", result.episode_returns)
+                self._log_run("transfer_train", f"task{i}/", result)
                 results.append(result)
                 init = result.params
             return {"train_results": results, "test": self._fine_tune(init, "transfer_test")}

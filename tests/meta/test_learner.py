@@ -270,6 +270,12 @@ def test_navigation_sequence_runs_and_logs_csv(tmp_path):
     logs = list((tmp_path / "logs").rglob("*.csv"))
     assert any("meta_test" in str(p) for p in logs) and any("meta_train" in str(p) for p in logs)
     assert (tmp_path / "checkpoints" / "meta_train_1.pt").exists()
+    # per episode: the return and the learning metrics, as the run recorded them
+    q_log = next(p for p in logs if "meta_train" in str(p) and p.name == "q_value.csv" and "task1" in str(p))
+    logged = [float(line.split(",")[-1]) for line in q_log.read_text().splitlines() if line.strip()]
+    recorded = [m["q_value"] for m in result.train_results[1].episode_metrics]
+    assert len(logged) == len(recorded) == 3
+    assert logged == pytest.approx(recorded)
 
 
 def test_skirmish_sequence_runs_through_the_same_protocol():
