@@ -9,6 +9,8 @@ implementation (``wendelinboehmer/dcg``, ``DeepCoordinationGraphMAC.greedy``; se
 computed separately from the previous messages, normalisation by the mean over *all* receiver
 actions, beliefs rebuilt with ``index_add_``, and the anytime joint action re-scored with the
 float32 joint value after every iteration. It is written for clarity of comparison, not speed.
+
+:class:`RecordingDCGMethod` and :func:`params_equal` serve the trainer tests.
 """
 
 from __future__ import annotations
@@ -16,7 +18,30 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-__all__ = ["fake_dcg_batch", "reference_joint_q", "reference_max_plus"]
+from c3f.meta.training import DCGMethod
+
+__all__ = ["RecordingDCGMethod", "fake_dcg_batch", "params_equal", "reference_joint_q", "reference_max_plus"]
+
+
+class RecordingDCGMethod(DCGMethod):
+    """A :class:`~c3f.meta.DCGMethod` that keeps the components it built last (``parts``) and counts
+    the forward calls of their loss (``loss_calls``)."""
+
+    def build(self, env):
+        parts = super().build(env)
+        self.parts, self.loss_calls = parts, 0
+
+        def count(*_):
+            self.loss_calls += 1
+
+        parts.loss.register_forward_hook(count)
+        return parts
+
+
+def params_equal(a: TensorDict, b: TensorDict) -> bool:
+    """Same keys and bit-identical tensors."""
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    return all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
 
 
 def fake_dcg_batch(

@@ -11,7 +11,7 @@ reference policies on the same worlds (``c3f.envs.navigation.policies.reference_
 Methods (``--methods``, comma-separated):
 
 * ``dcg``: DCG with the chosen settings (``c3f.meta.presets.navigation_dcg_config``: shaped signal,
-  8 episodes per poll, 4 gradient steps per episode, Polyak targets, Adam);
+  10 episodes per poll, 4 gradient steps per episode, Polyak targets, Adam);
 * ``dcg-no-shaping``: the same without the potential-based shaping;
 * ``vdn-graph``: the same settings on the empty coordination graph (utilities only: VDN with a GRU);
 * ``dcg-reference``: the settings the recipe used before this study (the reference's: one gradient step
@@ -211,7 +211,9 @@ def run_dcg(cfg: Config, task_name: str, method: str, seed: int) -> dict:
 def _up_to(curve: dict, episodes: int) -> dict:
     """The evaluations of ``curve`` up to ``episodes`` (a longer run in the same outdir has more)."""
     keep = sum(e <= episodes for e in curve["episodes"])
-    return {**curve, "episodes": curve["episodes"][:keep], "returns": curve["returns"][:keep]}
+    train = curve.get("train", [])[:episodes]
+    # time_s stays the wall time of the whole run so far (it is not recorded per evaluation)
+    return {**curve, "episodes": curve["episodes"][:keep], "returns": curve["returns"][:keep], "train": train}
 
 
 def run_anchor(cfg: Config, task_name: str, seed: int) -> dict:

@@ -48,23 +48,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
-    args = [
-        *("--seeds", "0", "--meta-train-episodes", "3", "--meta-test-episodes", "3"),
-        *(
-            "--eval-every",
-            "3",
-            "--max-steps",
-            "5",
-            "--hidden-size",
-            "8",
-            "--batch-episodes",
-            "1",
-            "--meta-batch-episodes",
-            "1",
-        ),
-        *("--episodes-per-poll", "1", "--updates-per-episode", "1"),
-        *("--bootstrap-resamples", "200", "--outdir", str(tmp_path)),
-    ]
+    args = [*TINY, "--seeds", "0", "--outdir", str(tmp_path)]
     result = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "c3f_navigation.py"), *args],
         capture_output=True,

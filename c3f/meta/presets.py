@@ -3,7 +3,7 @@
 :func:`navigation_dcg_config` is what ``examples/learning_study.py`` measured and what
 ``examples/c3f_navigation.py`` trains with (its quick and ``--paper`` configurations only change
 the budgets and the network size). Why each value, with the experiment that chose it, is in
-the study's ``README`` section and the comments below.
+``docs/learning.md``.
 """
 
 from __future__ import annotations

@@ -117,8 +117,9 @@ class DCGConfig:
             and the recorded returns stay the env's. With the navigation env's potential (the
             distance part of eq. (6)'s reward) and ``k = 1 / (1 - gamma)`` the distance part of
             the signal becomes ``(Phi(s') - Phi(s)) / (1 - gamma)``: each step's progress towards
-            the targets, instead of a state-dependent offset that no action changes. Applied
-            before ``reward_scale`` / ``reward_loc``.
+            the targets, instead of a state-dependent offset that no action changes (exactly so on
+            steps without a crash: the reward counts the robots alive before the step, ``Phi(s')``
+            those after it). Applied before ``reward_scale`` / ``reward_loc``.
         use_adjacency: dynamic coordination graph: switch edges off with ``("agents", "adjacency")``
             in the actor's max-plus and in the loss.
         graph: coordination graph topology over the team: one of ``"full"``, ``"cycle"``, ``"line"``,
@@ -488,13 +489,15 @@ class SubTaskTrainer:
     the loss, TD error, Q-value and gradient norm.
 
     Given a sequence of tasks, one network is trained on all of them (the ``multitask`` ablation of
-    the meta-learner): episode ``e`` is collected on task ``e % len(tasks)`` (one ``Collector`` per
+    the meta-learner): poll ``p`` is collected on task ``p % len(tasks)`` (one ``Collector`` per
     task) into the one replay buffer, padded to the longest task's limit. The tasks must share the
     observation, action and team sizes.
 
     Args:
         task_or_env_factory: a :class:`c3f.envs.Task` or any picklable callable returning an env
-            that follows c3f's env conventions (unbatched); or a non-empty list / tuple of them.
+            that follows c3f's env conventions (unbatched; with ``episodes_per_poll = k > 1`` it is
+            called as ``factory(batch_size=[k])`` and world ``i`` of ``set_seed(s)`` must get
+            ``s + i``); or a non-empty list / tuple of them.
         method: the :class:`DCGMethod`.
 
     Keyword Args:
@@ -587,6 +590,7 @@ class SubTaskTrainer:
             "version": CHECKPOINT_VERSION,
             "seed": self.seed,
             "episode": episode,
+            "episodes_per_poll": self.config.episodes_per_poll,
             "params": _plain(parts.loss.value_network_params.data),
             "target_params": _plain(parts.loss.target_value_network_params.data),
             "optimizer": parts.optimizer.state_dict(),
@@ -604,6 +608,13 @@ class SubTaskTrainer:
         if state["seed"] != self.seed:
             raise ValueError(
                 f"the checkpoint at {self.checkpoint_path} has seed={state['seed']}; this run has {self.seed}"
+            )
+        k = self.config.episodes_per_poll
+        if state.get("episodes_per_poll", 1) != k:
+            # Polls of another size see other worlds: the run would not continue as it began.
+            raise ValueError(
+                f"the checkpoint at {self.checkpoint_path} was written with episodes_per_poll="
+                f"{state.get('episodes_per_poll', 1)}; this run has episodes_per_poll={k}"
             )
         if state["episode"] > self.episodes:
             # Resuming would return the later parameters as if they were those after `episodes`.
@@ -684,6 +695,10 @@ class SubTaskTrainer:
                 poll = first // k
                 task = poll % len(collectors)
                 epsilon = float(actor.egreedy.eps)
+                # A world whose episode ended early restarted and may have finished another episode
+                # that the collector holds for its next batch: reset() drops it, so that every poll
+                # is k fresh episodes on its own seeds (and a resume sees the same).
+                collectors[task].reset()
                 # World i of the poll is seeded episode_seed(seed, first) + i (c3f's env convention).
                 collectors[task].env.set_seed(episode_seed(self.seed, first), static_seed=True)
                 data = next(batches[task])  # [k, T_max]: k whole episodes, padded

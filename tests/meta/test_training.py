@@ -14,6 +14,7 @@ from tensordict import TensorDict
 
 from c3f.envs import make_task
 from c3f.meta import DCGConfig, DCGMethod, RunResult, SubTaskTrainer, episode_seed
+from c3f.testing import RecordingDCGMethod, params_equal
 
 TINY = {
     "hidden_size": 8,
@@ -31,25 +32,6 @@ def _nav(max_steps=6, name="I"):
 
 def _method(**changes):
     return DCGMethod(DCGConfig(**{**TINY, **changes}))
-
-
-def _equal(a: TensorDict, b: TensorDict) -> bool:
-    assert set(a.keys(True, True)) == set(b.keys(True, True))
-    return all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
-
-
-class _Recording(DCGMethod):
-    """A DCGMethod that keeps its components and counts the loss's forward calls."""
-
-    def build(self, env):
-        parts = super().build(env)
-        self.parts, self.loss_calls = parts, 0
-
-        def count(*_):
-            self.loss_calls += 1
-
-        parts.loss.register_forward_hook(count)
-        return parts
 
 
 # -- config and method ------------------------------------------------------------------------------
@@ -126,7 +108,7 @@ def test_build_sizes_from_specs():
 
 # -- the run ----------------------------------------------------------------------------------------
 def test_run_result_and_buffer_layout():
-    method = _Recording(DCGConfig(**TINY))
+    method = RecordingDCGMethod(DCGConfig(**TINY))
     result = SubTaskTrainer(_nav(6), method, episodes=4, seed=0, episode_limit=8).run()
     assert isinstance(result, RunResult)
     assert len(result.episode_returns) == len(result.episode_metrics) == 4
@@ -140,7 +122,7 @@ def test_run_result_and_buffer_layout():
     assert batch["is_init"][:, 0].all() and not batch["is_init"][:, 1:6].any()
     # the actor acts with the trained parameters (shared with the loss)
     trained = TensorDict.from_module(method.parts.value_network).data
-    assert _equal(trained, result.params)
+    assert params_equal(trained, result.params)
 
 
 def test_same_seed_identical_params_different_seed_different():
@@ -148,8 +130,8 @@ def test_same_seed_identical_params_different_seed_different():
     a = SubTaskTrainer(_nav(), method, episodes=5, seed=3).run()
     b = SubTaskTrainer(_nav(), method, episodes=5, seed=3).run()
     c = SubTaskTrainer(_nav(), method, episodes=5, seed=4).run()
-    assert _equal(a.params, b.params) and a.episode_returns == b.episode_returns
-    assert not _equal(a.params, c.params)
+    assert params_equal(a.params, b.params) and a.episode_returns == b.episode_returns
+    assert not params_equal(a.params, c.params)
     assert a.episode_returns != c.episode_returns
 
 
@@ -160,7 +142,7 @@ def test_run_leaves_the_global_rng_alone():
 
 
 def test_loss_called_once_per_episode_after_warm_up():
-    method = _Recording(DCGConfig(**{**TINY, "batch_episodes": 3, "buffer_episodes": 4}))
+    method = RecordingDCGMethod(DCGConfig(**{**TINY, "batch_episodes": 3, "buffer_episodes": 4}))
     result = SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=7, seed=0).run()
     assert method.loss_calls == 7 - 3 + 1
     losses = [m["loss"] for m in result.episode_metrics]
@@ -169,31 +151,31 @@ def test_loss_called_once_per_episode_after_warm_up():
 
 
 def test_hard_target_copy_every_target_update_episodes():
-    method = _Recording(DCGConfig(**{**TINY, "target_update_episodes": 2}))
+    method = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update_episodes": 2}))
     SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=4, seed=0).run()
     loss = method.parts.loss
-    assert _equal(loss.value_network_params.data, loss.target_value_network_params.data)  # copied at 4
-    method = _Recording(DCGConfig(**{**TINY, "target_update_episodes": 2}))
+    assert params_equal(loss.value_network_params.data, loss.target_value_network_params.data)  # copied at 4
+    method = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update_episodes": 2}))
     SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=5, seed=0).run()
     loss = method.parts.loss
-    assert not _equal(loss.value_network_params.data, loss.target_value_network_params.data)  # step 5
+    assert not params_equal(loss.value_network_params.data, loss.target_value_network_params.data)  # step 5
 
 
 def test_init_params_are_used():
     task = make_task("matrix", "climbing")
     donor = SubTaskTrainer(task, _method(), episodes=4, seed=7).run().params
     # no learning (batch never fills): the result is exactly the loaded parameters
-    method = _Recording(DCGConfig(**{**TINY, "batch_episodes": 5}))
+    method = RecordingDCGMethod(DCGConfig(**{**TINY, "batch_episodes": 5}))
     loaded = SubTaskTrainer(task, method, episodes=2, seed=0, init_params=donor).run()
-    assert _equal(loaded.params, donor)
-    assert _equal(method.parts.loss.target_value_network_params.data, donor)
+    assert params_equal(loaded.params, donor)
+    assert params_equal(method.parts.loss.target_value_network_params.data, donor)
     fresh = SubTaskTrainer(task, _method(batch_episodes=5), episodes=2, seed=0).run()
-    assert not _equal(fresh.params, donor)
+    assert not params_equal(fresh.params, donor)
     # a plain nested dict works as well
     again = SubTaskTrainer(
         task, _method(batch_episodes=5), episodes=0, seed=0, init_params=donor.to_dict()
     ).run()
-    assert _equal(again.params, donor)
+    assert params_equal(again.params, donor)
 
 
 def test_episode_limit_truncates_longer_episodes():
@@ -228,12 +210,12 @@ def test_checkpoint_is_atomic_and_loads_weights_only(tmp_path):
     state = torch.load(path, weights_only=True)
     assert state["episode"] == 5 and state["episode_returns"] == result.episode_returns
     assert {"params", "target_params", "optimizer", "epsilon", "replay_buffer", "rng_state"} <= set(state)
-    assert _equal(TensorDict(state["params"]), result.params)
+    assert params_equal(TensorDict(state["params"]), result.params)
     # a finished run resumes to the same result without training further
-    method = _Recording(DCGConfig(**TINY))
+    method = RecordingDCGMethod(DCGConfig(**TINY))
     again = SubTaskTrainer(_nav(), method, episodes=5, seed=0, checkpoint_path=path).run()
     assert method.loss_calls == 0
-    assert _equal(again.params, result.params) and again.episode_returns == result.episode_returns
+    assert params_equal(again.params, result.params) and again.episode_returns == result.episode_returns
     assert len(again.replay_buffer) == len(result.replay_buffer)
     # a checkpoint of another seed is refused
     with pytest.raises(ValueError, match="seed"):
@@ -248,7 +230,7 @@ def test_resume_in_process_matches_uninterrupted(tmp_path):
     resumed = SubTaskTrainer(
         _nav(), _method(), episodes=9, seed=2, checkpoint_path=path, checkpoint_every=4
     ).run()
-    assert _equal(full.params, resumed.params)
+    assert params_equal(full.params, resumed.params)
     assert full.episode_returns == resumed.episode_returns
 
 
@@ -284,7 +266,7 @@ def test_on_episode_sees_every_trained_episode_once_also_across_a_resume(tmp_pat
 # -- joint training on several tasks (the multitask ablation) ---------------------------------------
 def test_joint_training_alternates_the_tasks_into_one_buffer_padded_to_the_longest():
     tasks = [_nav(4, "I"), _nav(6, "II")]
-    method = _Recording(DCGConfig(**TINY))
+    method = RecordingDCGMethod(DCGConfig(**TINY))
     result = SubTaskTrainer(tasks, method, episodes=5, seed=1).run()
     assert [m["task"] for m in result.episode_metrics] == [0.0, 1.0, 0.0, 1.0, 0.0]
     assert [m["length"] for m in result.episode_metrics] == [4.0, 6.0, 4.0, 6.0, 4.0]
@@ -293,11 +275,11 @@ def test_joint_training_alternates_the_tasks_into_one_buffer_padded_to_the_longe
     assert stored.batch_size == (5, 6)  # padded to task II's limit
     assert stored["collector", "mask"].sum(-1).tolist() == [4, 6, 4, 6, 4]
     again = SubTaskTrainer(tasks, _method(), episodes=5, seed=1).run()
-    assert _equal(result.params, again.params)
+    assert params_equal(result.params, again.params)
     # one task in a list is the plain single-task run
     single = SubTaskTrainer(_nav(4, "I"), _method(), episodes=3, seed=1).run()
     listed = SubTaskTrainer([_nav(4, "I")], _method(), episodes=3, seed=1).run()
-    assert _equal(single.params, listed.params) and single.episode_returns == listed.episode_returns
+    assert params_equal(single.params, listed.params) and single.episode_returns == listed.episode_returns
 
 
 def test_joint_training_refuses_tasks_of_different_sizes():
@@ -351,5 +333,5 @@ def test_killed_subprocess_resumes_bit_identical(tmp_path):
     result = torch.load(out, weights_only=True)
 
     full = SubTaskTrainer(_nav(), _method(), episodes=episodes, seed=5).run()
-    assert _equal(TensorDict(result["params"]), full.params)
+    assert params_equal(TensorDict(result["params"]), full.params)
     assert result["returns"] == full.episode_returns

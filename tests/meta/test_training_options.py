@@ -16,7 +16,7 @@ from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer, episode_seed, greedy_
 from c3f.modules import CoordinationGraph, DCGValueNetwork
 from c3f.objectives import DCGLoss
 from c3f.objectives.dcg import n_step_target
-from c3f.testing import fake_dcg_batch
+from c3f.testing import RecordingDCGMethod, fake_dcg_batch, params_equal
 
 TINY = {
     "hidden_size": 8,
@@ -34,24 +34,6 @@ def _nav(max_steps=5, name="I"):
 
 def _method(**changes):
     return DCGMethod(DCGConfig(**{**TINY, **changes}))
-
-
-def _equal(a: TensorDict, b: TensorDict) -> bool:
-    return all(torch.equal(a[k], b[k]) for k in a.keys(True, True))
-
-
-class _Recording(DCGMethod):
-    """Keeps its components and counts the loss's forward calls."""
-
-    def build(self, env):
-        parts = super().build(env)
-        self.parts, self.loss_calls = parts, 0
-
-        def count(*_):
-            self.loss_calls += 1
-
-        parts.loss.register_forward_hook(count)
-        return parts
 
 
 # -- bad values --------------------------------------------------------------------------------------
@@ -183,7 +165,7 @@ def test_k_episodes_per_poll_equal_k_single_polls_on_the_same_seeds():
     stored = result.replay_buffer.storage[:6]
     torch.manual_seed(0)  # the trainer builds its components right after seeding with its seed
     parts = _method(**greedy).build(task.make_env())
-    assert _equal(parts.loss.value_network_params.data, result.params)
+    assert params_equal(parts.loss.value_network_params.data, result.params)
     for episode in range(6):
         first, i = divmod(episode, 3)
         env = parts.acting_env(task.make_env(), 6)
@@ -209,13 +191,13 @@ def test_k_per_poll_metrics_epsilon_and_checkpoint_resume(tmp_path):
     resumed = SubTaskTrainer(
         _nav(), method, episodes=8, seed=1, checkpoint_path=path, checkpoint_every=2
     ).run()
-    assert _equal(full.params, resumed.params) and full.episode_returns == resumed.episode_returns
+    assert params_equal(full.params, resumed.params) and full.episode_returns == resumed.episode_returns
 
 
 # -- gradient steps per episode ---------------------------------------------------------------------------
 @pytest.mark.parametrize("k, updates", [(1, 3), (2, 2)])
 def test_gradient_steps_per_episode(k, updates):
-    method = _Recording(DCGConfig(**{**TINY, "episodes_per_poll": k, "updates_per_episode": updates}))
+    method = RecordingDCGMethod(DCGConfig(**{**TINY, "episodes_per_poll": k, "updates_per_episode": updates}))
     SubTaskTrainer(_nav(), method, episodes=6, seed=0).run()
     polls_learning = [first for first in range(0, 6, k) if first + k >= TINY["batch_episodes"]]
     assert method.loss_calls == len(polls_learning) * k * updates
@@ -224,27 +206,27 @@ def test_gradient_steps_per_episode(k, updates):
 def test_more_gradient_steps_change_the_result():
     one = SubTaskTrainer(_nav(), _method(), episodes=4, seed=0).run()
     two = SubTaskTrainer(_nav(), _method(updates_per_episode=2), episodes=4, seed=0).run()
-    assert not _equal(one.params, two.params)
+    assert not params_equal(one.params, two.params)
 
 
 # -- target updates -----------------------------------------------------------------------------------------
 def test_polyak_tau_1_equals_a_hard_copy_every_episode():
-    hard = _Recording(DCGConfig(**{**TINY, "target_update_episodes": 1}))
-    polyak = _Recording(DCGConfig(**{**TINY, "target_update": "polyak", "polyak_tau": 1.0}))
+    hard = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update_episodes": 1}))
+    polyak = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update": "polyak", "polyak_tau": 1.0}))
     a = SubTaskTrainer(_nav(), hard, episodes=5, seed=0).run()
     b = SubTaskTrainer(_nav(), polyak, episodes=5, seed=0).run()
-    assert _equal(a.params, b.params)
-    assert _equal(
+    assert params_equal(a.params, b.params)
+    assert params_equal(
         hard.parts.loss.target_value_network_params.data, polyak.parts.loss.target_value_network_params.data
     )
-    assert _equal(polyak.parts.loss.target_value_network_params.data, b.params)
+    assert params_equal(polyak.parts.loss.target_value_network_params.data, b.params)
 
 
 def test_polyak_moves_the_target_by_tau():
     """After one gradient step, target = (1 - tau) * init + tau * online."""
     tau = 0.25
     cfg = {**TINY, "batch_episodes": 2, "target_update": "polyak", "polyak_tau": tau}
-    method = _Recording(DCGConfig(**cfg))
+    method = RecordingDCGMethod(DCGConfig(**cfg))
     result = SubTaskTrainer(_nav(), method, episodes=2, seed=0).run()  # one gradient step, at episode 2
     assert method.loss_calls == 1
     torch.manual_seed(0)
@@ -261,11 +243,11 @@ def test_optimizer_choice():
     assert (parts.optimizer.param_groups[0]["lr"], parts.optimizer.param_groups[0]["eps"]) == (1e-3, 1e-6)
     adam = SubTaskTrainer(_nav(), _method(optimizer="adam"), episodes=3, seed=0).run()
     rms = SubTaskTrainer(_nav(), _method(), episodes=3, seed=0).run()
-    assert not _equal(adam.params, rms.params)
+    assert not params_equal(adam.params, rms.params)
 
 
 def test_dcg_s_state_value_head_is_trained():
-    method = _Recording(DCGConfig(**{**TINY, "state_value": True}))
+    method = RecordingDCGMethod(DCGConfig(**{**TINY, "state_value": True}))
     result = SubTaskTrainer(_nav(), method, episodes=3, seed=0).run()
     head = method.parts.value_network.state_value_head
     assert head is not None
@@ -309,7 +291,7 @@ def test_shaping_keeps_the_recorded_returns_and_changes_learning():
     shaped = SubTaskTrainer(_nav(name="1x1"), _method(potential_shaping=100.0), episodes=4, seed=0).run()
     # the first two episodes are collected before any learning, with the same init and RNG
     assert plain.episode_returns[:2] == shaped.episode_returns[:2]
-    assert not _equal(plain.params, shaped.params)
+    assert not params_equal(plain.params, shaped.params)
 
 
 # -- greedy evaluation ----------------------------------------------------------------------------------------
@@ -327,3 +309,44 @@ def test_greedy_returns_equal_one_world_greedy_rollouts():
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(4, parts.actor, break_when_any_done=False)
         assert float(rollout["next", "reward"].sum()) == pytest.approx(returns[i], rel=1e-6)
+
+
+def _ending_early(max_steps=5):
+    """1 robot, random crashes, no substitute: episodes end early (terminated) and at different steps."""
+    task = make_task("navigation", "1x1")
+    config = dataclasses.replace(task.config, max_steps=max_steps, crash_rate=0.4, substitute_type=None)
+    return dataclasses.replace(task, config=config)
+
+
+def test_episodes_that_end_early_leave_nothing_for_the_next_poll():
+    task = _ending_early()
+    greedy = {"eps_start": 0.0, "eps_end": 0.0, "batch_episodes": 8}  # no learning within 8 episodes
+    result = SubTaskTrainer(task, _method(**greedy, episodes_per_poll=2), episodes=8, seed=0).run()
+    lengths = [int(m["length"]) for m in result.episode_metrics]
+    assert min(lengths) < 5  # some episodes terminate early
+    torch.manual_seed(0)
+    parts = _method(**greedy).build(task.make_env())
+    for episode in range(8):
+        first, i = divmod(episode, 2)
+        env = parts.acting_env(task.make_env(), 5)
+        env.set_seed(episode_seed(0, 2 * first) + i)
+        with set_exploration_type(ExplorationType.RANDOM):
+            rollout = env.rollout(5, parts.actor, break_when_any_done=True)
+        assert rollout.shape[0] == lengths[episode], episode
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_resume_is_exact_with_episodes_that_end_early(tmp_path, k):
+    method = _method(episodes_per_poll=k)
+    full = SubTaskTrainer(_ending_early(), method, episodes=8, seed=3).run()
+    path = tmp_path / "ck.pt"
+    for stop in (2, 6, 8):
+        part = SubTaskTrainer(_ending_early(), method, episodes=stop, seed=3, checkpoint_path=path).run()
+    assert params_equal(full.params, part.params) and full.episode_returns == part.episode_returns
+
+
+def test_a_checkpoint_of_another_poll_size_is_refused(tmp_path):
+    path = tmp_path / "ck.pt"
+    SubTaskTrainer(_nav(), _method(episodes_per_poll=2), episodes=2, seed=0, checkpoint_path=path).run()
+    with pytest.raises(ValueError, match="episodes_per_poll=2; this run has episodes_per_poll=1"):
+        SubTaskTrainer(_nav(), _method(), episodes=4, seed=0, checkpoint_path=path).run()
