@@ -18,7 +18,8 @@ collection.
 Rows, per setting:
 
 * "random policy, collection": the baseline, s per 100-step episode;
-* "collection only": the episodes before learning starts (the first poll left out as warm-up);
+* "collection only": the episodes before learning starts (the first poll left out as warm-up when
+  there is a later one);
 * "collection + update": the episodes from the first update on;
 * "ACT over 200 episodes": ``(w * collection + (200 - w) * (collection + update)) / 200`` with ``w``
   the episodes before learning starts: the mean a 200-episode meta-training run of the paper has.
@@ -85,8 +86,10 @@ def dcg_episode_s(config: DCGConfig, task, episodes: int, seed: int) -> tuple[fl
     result = SubTaskTrainer(task, DCGMethod(config), episodes=episodes, seed=seed).run()
     times = [m["time_s"] for m in result.episode_metrics]
     warm_up = next(i for i, m in enumerate(result.episode_metrics) if m["loss"] == m["loss"])
-    # the first poll (collector and env warm-up) is left out of the collection-only mean
-    return float(np.mean(times[config.episodes_per_poll : warm_up])), float(np.mean(times[warm_up:])), warm_up
+    # the first poll (collector and env warm-up) is left out of the collection-only mean unless it is
+    # the only poll before learning starts
+    skip = config.episodes_per_poll if warm_up > config.episodes_per_poll else 0
+    return float(np.mean(times[skip:warm_up])), float(np.mean(times[warm_up:])), warm_up
 
 
 def main() -> None:
