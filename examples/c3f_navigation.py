@@ -193,7 +193,7 @@ def make_sequence(cfg: Config):
         return seq
 
     def cut(task):
-        return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=cfg.max_steps))
+        return task.replace_config(max_steps=cfg.max_steps)
 
     return dataclasses.replace(
         seq, train_tasks=tuple(cut(t) for t in seq.train_tasks), test_task=cut(seq.test_task)

@@ -15,7 +15,6 @@ The numbers of ``docs/learning.md`` come from this script (seed 0). Run:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -117,7 +116,7 @@ def main() -> None:
         parser.error(f"--episodes {args.episodes}; expected a multiple of --eval-every {args.eval_every}")
     task = make_task("navigation", args.task)
     if args.max_steps:
-        task = dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=args.max_steps))
+        task = task.replace_config(max_steps=args.max_steps)
     refs = reference_returns(task, episodes=EVAL_WORLDS, seed=EVAL_SEED)
     print(
         f"task {args.task}: stop {refs['stop']:.1f}, random {refs['random']:.1f}, scripted {refs['scripted']:.1f}"

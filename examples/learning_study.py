@@ -136,7 +136,7 @@ def split(text: str) -> list[str]:
 def make_study_task(cfg: Config, name: str):
     task = make_task("navigation", name)
     if cfg.max_steps > 0:
-        task = dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=cfg.max_steps))
+        task = task.replace_config(max_steps=cfg.max_steps)
     return task
 
 

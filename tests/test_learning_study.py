@@ -2,7 +2,6 @@
 (slow) the learning test on one robot / one target that fails when learning breaks."""
 
 import csv
-import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -50,7 +49,7 @@ def test_tiny_study_writes_report_csv_and_figures_and_resumes(tmp_path):
     assert len(rows) == 2 * 2 * 2 * 3  # tasks x methods x seeds x evaluations (0, 10, 20)
     # the normalised column is (raw - stop) / (scripted - stop) with the references on the same worlds
     task = make_task("navigation", "1x1")
-    task = dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=25))
+    task = task.replace_config(max_steps=25)
     refs = reference_returns(task, episodes=4, seed=12345)
     for row in rows:
         if row["task"] == "1x1":

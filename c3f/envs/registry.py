@@ -67,6 +67,10 @@ class Task:
     config: Any
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
+    def replace_config(self, **changes: Any) -> Task:
+        """This task with fields of its (frozen) config replaced, e.g. ``task.replace_config(max_steps=20)``."""
+        return dataclasses.replace(self, config=dataclasses.replace(self.config, **changes))
+
     def make_env(self, **kwargs: Any):
         """Builds this task's TorchRL env."""
         return _family(self.family).make_env(self.config, **{**self.env_kwargs, **kwargs})

@@ -1,7 +1,5 @@
 """The meta-learner: phases, determinism, meta-update modes, meta-test init, chunking, baseline, validation."""
 
-import dataclasses
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -32,7 +30,7 @@ def _method(**changes):
 
 def _nav(name, max_steps=4):
     task = make_task("navigation", name)
-    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=max_steps))
+    return task.replace_config(max_steps=max_steps)
 
 
 def _matrix2():
@@ -283,7 +281,7 @@ def test_skirmish_sequence_runs_through_the_same_protocol():
     seq = task_sequence("skirmish", "symmetric:2s3z_vs_2s3z")
 
     def cut(task):
-        return dataclasses.replace(task, config=dataclasses.replace(task.config, episode_limit=8))
+        return task.replace_config(episode_limit=8)
 
     seq = TaskSequence(seq.family, seq.key, tuple(cut(t) for t in seq.train_tasks), cut(seq.test_task))
     learner = _learner(

@@ -1,6 +1,5 @@
 """A MetaLearner killed mid-run and restarted on the same workdir ends exactly as an uninterrupted run."""
 
-import dataclasses
 import os
 import subprocess
 import sys
@@ -33,7 +32,7 @@ _SCRIPT = textwrap.dedent(
 
     def nav(name):
         task = make_task("navigation", name)
-        return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
+        return task.replace_config(max_steps=6)
 
     workdir, out = sys.argv[1], sys.argv[2]
     sequence = TaskSequence("navigation", "tiny", (nav("I"), nav("II")), nav("IV"))
@@ -51,7 +50,7 @@ _SCRIPT = textwrap.dedent(
 
 def _nav(name):
     task = make_task("navigation", name)
-    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
+    return task.replace_config(max_steps=6)
 
 
 def _equal(a, b) -> bool:

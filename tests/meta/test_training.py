@@ -1,6 +1,5 @@
 """One DCG training run per sub-task: determinism, init params, loss calls, checkpoints, resume."""
 
-import dataclasses
 import os
 import subprocess
 import sys
@@ -27,7 +26,7 @@ TINY = {
 
 def _nav(max_steps=6, name="I"):
     task = make_task("navigation", name)
-    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=max_steps))
+    return task.replace_config(max_steps=max_steps)
 
 
 def _method(**changes):
@@ -297,7 +296,7 @@ _SCRIPT = textwrap.dedent(
     from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer
     path, out, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
     task = make_task("navigation", "I")
-    task = dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=6))
+    task = task.replace_config(max_steps=6)
     method = DCGMethod(DCGConfig(**{tiny!r}))
     result = SubTaskTrainer(task, method, episodes=episodes, seed=5, checkpoint_path=path, checkpoint_every=3).run()
     torch.save({{"params": result.params.to_dict(), "returns": result.episode_returns}}, out)

@@ -2,8 +2,6 @@
 n-step targets, k episodes per poll, gradient steps per episode, Polyak / hard target updates,
 optimiser, DCG-S, potential-based shaping, greedy evaluation, bad values."""
 
-import dataclasses
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -29,7 +27,7 @@ TINY = {
 
 def _nav(max_steps=5, name="I"):
     task = make_task("navigation", name)
-    return dataclasses.replace(task, config=dataclasses.replace(task.config, max_steps=max_steps))
+    return task.replace_config(max_steps=max_steps)
 
 
 def _method(**changes):
@@ -249,10 +247,10 @@ def test_optimizer_choice():
 def test_dcg_s_state_value_head_is_trained():
     method = RecordingDCGMethod(DCGConfig(**{**TINY, "state_value": True}))
     result = SubTaskTrainer(_nav(), method, episodes=3, seed=0).run()
-    head = method.parts.value_network.state_value_head
-    assert head is not None
-    state_keys = [k for k in result.params.keys(True, True) if "3" in k]  # the network's 4th module
-    assert state_keys
+    assert method.parts.value_network.state_value_head is not None
+    names = method.parts.value_network.parameter_groups()["state_value"]
+    state_keys = [tuple(name.split(".")) for name in names]
+    assert state_keys and all(k in result.params.keys(True, True) for k in state_keys)
     torch.manual_seed(0)
     init = _method(state_value=True).build(_nav().make_env()).loss.value_network_params.data
     assert any(not torch.equal(init[k], result.params[k]) for k in state_keys)
@@ -313,9 +311,9 @@ def test_greedy_returns_equal_one_world_greedy_rollouts():
 
 def _ending_early(max_steps=5):
     """1 robot, random crashes, no substitute: episodes end early (terminated) and at different steps."""
-    task = make_task("navigation", "1x1")
-    config = dataclasses.replace(task.config, max_steps=max_steps, crash_rate=0.4, substitute_type=None)
-    return dataclasses.replace(task, config=config)
+    return make_task("navigation", "1x1").replace_config(
+        max_steps=max_steps, crash_rate=0.4, substitute_type=None
+    )
 
 
 def test_episodes_that_end_early_leave_nothing_for_the_next_poll():
