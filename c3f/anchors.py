@@ -1,11 +1,13 @@
-"""Anchor learners built only from TorchRL's own components: VDN and QMIX on c3f envs.
+"""Anchor learners built only from TorchRL's own components: VDN, QMIX and IQL on c3f envs.
 
 An *anchor* answers "is this env learnable at this budget?" without any c3f learning code: the
 agents are a shared-parameter :class:`~torchrl.modules.MultiAgentMLP` behind a
 :class:`~torchrl.modules.QValueModule` (greedy over the available actions) with an
 :class:`~torchrl.modules.EGreedyModule` for collection; the mixer is torchrl's
-:class:`~torchrl.modules.VDNMixer` or :class:`~torchrl.modules.QMixer`; the loss is
-:class:`~torchrl.objectives.multiagent.QMixerLoss` (TD(0)) with a
+:class:`~torchrl.modules.VDNMixer` or :class:`~torchrl.modules.QMixer` and the loss
+:class:`~torchrl.objectives.multiagent.QMixerLoss` (TD(0)), or, for independent Q-learning (IQL), no
+mixer and :class:`~torchrl.objectives.DQNLoss` on every agent's own Q with the team reward (as
+BenchMARL's IQL: the root reward and done flags copied to each agent); a
 :class:`~torchrl.objectives.SoftUpdate` target; data come from a :class:`~torchrl.collectors.Collector`
 on the batched env into a uniform transition replay buffer (``TensorDictReplayBuffer`` +
 ``LazyTensorStorage`` + ``RandomSampler``). The loop is the one of torchrl's
@@ -58,7 +60,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ExplorationType, RewardSum, set_exploration_type
 from torchrl.modules import EGreedyModule, MultiAgentMLP, QMixer, QValueModule, VDNMixer
-from torchrl.objectives import SoftUpdate, ValueEstimators
+from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 from torchrl.objectives.multiagent import QMixerLoss
 
 from c3f.envs.conventions import env_sizes, episode_limit
@@ -75,7 +77,7 @@ __all__ = [
 ]
 
 GROUP = "agents"
-MIXERS = ("vdn", "qmix")
+MIXERS = ("vdn", "qmix", "iql")
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
@@ -84,6 +86,8 @@ _MASK = (GROUP, "action_mask")
 _ACTION = (GROUP, "action")
 _ACTION_VALUE = (GROUP, "action_value")
 _CHOSEN = (GROUP, "chosen_action_value")
+# IQL's per-agent copies of the team reward and end flags (written by replay_batch).
+_AGENT_REWARD, _AGENT_DONE, _AGENT_TERMINATED = ((GROUP, key) for key in ("reward", "done", "terminated"))
 
 
 @dataclass(frozen=True)
@@ -91,8 +95,9 @@ class VDNAnchorConfig:
     """Hyper-parameters of the TorchRL VDN / QMIX anchor (defaults: the learning study's).
 
     Attributes:
-        mixer: ``"vdn"`` (:class:`~torchrl.modules.VDNMixer`, Q_tot = sum of the agents' Qs) or
-            ``"qmix"`` (:class:`~torchrl.modules.QMixer` on the env's global ``"state"``).
+        mixer: ``"vdn"`` (:class:`~torchrl.modules.VDNMixer`, Q_tot = sum of the agents' Qs),
+            ``"qmix"`` (:class:`~torchrl.modules.QMixer` on the env's global ``"state"``) or
+            ``"iql"`` (no mixer: each agent's Q learns the team reward by ``DQNLoss``).
         hidden_size: width of each hidden layer of the agents' shared MLP.
         depth: number of hidden layers of the agents' MLP.
         activation: hidden activation of the MLP, one of ``"tanh"`` (torchrl's default),
@@ -125,7 +130,7 @@ class VDNAnchorConfig:
         >>> VDNAnchorConfig(mixer="qtran")
         Traceback (most recent call last):
         ...
-        ValueError: mixer='qtran'; expected one of ('vdn', 'qmix')
+        ValueError: mixer='qtran'; expected one of ('vdn', 'qmix', 'iql')
     """
 
     mixer: str = "vdn"
@@ -202,8 +207,10 @@ class AnchorParts(NamedTuple):
     qnet: TensorDictSequential  #: greedy Q-value actor: MLP + masked ``QValueModule`` (evaluation policy)
     explore: EGreedyModule  #: the epsilon-greedy module (``.step(frames)`` anneals it)
     policy: TensorDictSequential  #: ``qnet`` then ``explore``: the collection policy
-    mixer: TensorDictModule  #: the VDN / QMIX mixer, ``("agents", "chosen_action_value")`` -> ``"chosen_action_value"``
-    loss: QMixerLoss  #: TD(0) loss on the mixed value, with target networks
+    mixer: (
+        TensorDictModule | None
+    )  #: VDN / QMIX: ``("agents", "chosen_action_value")`` -> ``"chosen_action_value"``; IQL: None
+    loss: QMixerLoss | DQNLoss  #: TD(0) loss on the mixed value (IQL: on each agent's), with target networks
     target_updater: SoftUpdate
     optimizer: torch.optim.Adam
     replay_keys: tuple  #: the entries a transition keeps in the replay buffer
@@ -309,26 +316,38 @@ def build_anchor(env: EnvBase, config: VDNAnchorConfig) -> AnchorParts:
     )
     policy = TensorDictSequential(qnet, explore)
 
-    if config.mixer == "vdn":
-        mixer = TensorDictModule(
-            VDNMixer(n_agents=n_agents, device="cpu"), in_keys=[_CHOSEN], out_keys=["chosen_action_value"]
+    if config.mixer == "iql":
+        mixer = None
+        # Each agent's TD(0) target from its own Q and the team reward copied to it (replay_batch).
+        loss = DQNLoss(qnet, loss_function=config.loss_function, delay_value=True, action_space="categorical")
+        loss.set_keys(
+            value=_CHOSEN,
+            action_value=_ACTION_VALUE,
+            action=_ACTION,
+            reward=_AGENT_REWARD,
+            done=_AGENT_DONE,
+            terminated=_AGENT_TERMINATED,
         )
     else:
-        state_shape = tuple(env.full_observation_spec["state"].shape[len(env.batch_size) :])
-        mixer = TensorDictModule(
-            QMixer(
-                state_shape=state_shape,
-                mixing_embed_dim=config.mixing_embed_dim,
-                n_agents=n_agents,
-                device="cpu",
-            ),
-            in_keys=[_CHOSEN, "state"],
-            out_keys=["chosen_action_value"],
+        if config.mixer == "vdn":
+            mixer = TensorDictModule(
+                VDNMixer(n_agents=n_agents, device="cpu"), in_keys=[_CHOSEN], out_keys=["chosen_action_value"]
+            )
+        else:
+            state_shape = tuple(env.full_observation_spec["state"].shape[len(env.batch_size) :])
+            mixer = TensorDictModule(
+                QMixer(
+                    state_shape=state_shape,
+                    mixing_embed_dim=config.mixing_embed_dim,
+                    n_agents=n_agents,
+                    device="cpu",
+                ),
+                in_keys=[_CHOSEN, "state"],
+                out_keys=["chosen_action_value"],
+            )
+        loss = QMixerLoss(
+            qnet, mixer, loss_function=config.loss_function, delay_value=True, action_space="categorical"
         )
-
-    loss = QMixerLoss(
-        qnet, mixer, loss_function=config.loss_function, delay_value=True, action_space="categorical"
-    )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=config.gamma)
     target_updater = SoftUpdate(loss, tau=config.tau)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
@@ -351,7 +370,9 @@ def build_anchor(env: EnvBase, config: VDNAnchorConfig) -> AnchorParts:
 def replay_batch(data: TensorDictBase, replay_keys: Sequence, config: VDNAnchorConfig) -> TensorDictBase:
     """A collector batch as flat transitions for the replay buffer: only ``replay_keys``, batch
     dims flattened, and ``("next", "reward")`` replaced by the learning signal
-    ``(reward - reward_loc) / reward_scale`` (``data`` itself is left unchanged).
+    ``(reward - reward_loc) / reward_scale`` (``data`` itself is left unchanged). For IQL the
+    signal and the ``done`` / ``terminated`` flags are also copied to every agent,
+    ``("next", "agents", key)`` ``[*, N, 1]``: ``DQNLoss`` reads them beside each agent's Q.
 
     Examples:
         >>> import torch
@@ -363,6 +384,15 @@ def replay_batch(data: TensorDictBase, replay_keys: Sequence, config: VDNAnchorC
     out = data.select(*replay_keys).reshape(-1)
     reward = out.get(("next", "reward"))
     out.set(("next", "reward"), (reward - config.reward_loc) / config.reward_scale)
+    if config.mixer == "iql":
+        n_agents = out.get(_ACTION).shape[-1]
+        for root, agent_key in (
+            ("reward", _AGENT_REWARD),
+            ("done", _AGENT_DONE),
+            ("terminated", _AGENT_TERMINATED),
+        ):
+            value = out.get(("next", root))  # [*, 1]
+            out.set(("next", *agent_key), value.unsqueeze(-2).expand(*value.shape[:-1], n_agents, 1).clone())
     return out
 
 
@@ -511,10 +541,13 @@ def train_anchor(
 
 
 def _q_tot(parts: AnchorParts, batch: TensorDictBase) -> torch.Tensor:
-    """Mean mixed Q of the replayed actions, with the online parameters."""
+    """Mean mixed Q of the replayed actions, with the online parameters (IQL: the agents' mean Q,
+    each an estimate of the team's return)."""
     now_keys = [k for k in parts.replay_keys if not (isinstance(k, tuple) and k[0] == "next")]
     td = parts.qnet(batch.select(*now_keys).clone(False))
     q = td.get(_ACTION_VALUE).gather(-1, batch.get(_ACTION).unsqueeze(-1))
+    if parts.mixer is None:
+        return q.mean()
     td.set(_CHOSEN, q)
     return parts.mixer(td).get("chosen_action_value").mean()
 

@@ -18,7 +18,9 @@ Methods (``--methods``, comma-separated):
   on 32 episodes per episode, hard target copy every 200 episodes, RMSprop, no shaping);
 * ``anchor-vdn``: the anchor built from TorchRL's own components only (``c3f.anchors``: shared
   ``MultiAgentMLP``, ``VDNMixer``, ``QMixerLoss``, transition replay, 100 gradient steps per 400 frames),
-  run on the same budget in one-world episodes (frames / episode length).
+  run on the same budget in one-world episodes (frames / episode length);
+* ``anchor-iql``: the same anchor without a mixer: independent Q-learning, every agent's Q trained by
+  TorchRL's ``DQNLoss`` on the team reward.
 
 Outputs, under ``--outdir`` (basename ``--report``, default ``study``): ``study.md`` (references, then
 the normalised greedy score per method and episode with 95 % percentile-bootstrap CIs over seeds, the raw
@@ -64,7 +66,9 @@ from c3f.evaluation import bootstrap_ci, normalised_score  # noqa: E402
 from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer, greedy_returns  # noqa: E402
 from c3f.meta.presets import navigation_dcg_config  # noqa: E402
 
-METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-reference", "anchor-vdn")
+#: The anchors' methods and their mixer (c3f.anchors); every other method is DCG-family.
+ANCHORS = {"anchor-vdn": "vdn", "anchor-iql": "iql"}
+METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-reference", *ANCHORS)
 
 
 @dataclass
@@ -115,9 +119,9 @@ def parse_config(argv: list[str] | None = None) -> Config:
     # Evaluations fall between polls: DCG collects episodes_per_poll episodes per poll, the anchor
     # frames_per_batch frames per batch.
     k = navigation_dcg_config(tasks[0].config).episodes_per_poll
-    if any(m != "anchor-vdn" for m in methods) and cfg.eval_every % k:
+    if any(m not in ANCHORS for m in methods) and cfg.eval_every % k:
         parser.error(f"--eval-every {cfg.eval_every}; expected a multiple of DCG's episodes per poll ({k})")
-    if "anchor-vdn" in methods:
+    if any(m in ANCHORS for m in methods):
         for task in tasks:
             frames, batch = cfg.eval_every * task.config.max_steps, anchor_config(task).frames_per_batch
             if frames % batch:
@@ -159,9 +163,9 @@ def dcg_config(cfg: Config, method: str, task) -> DCGConfig:
     raise ValueError(f"method={method!r}; expected a DCG method of {METHODS}")
 
 
-def anchor_config(task) -> VDNAnchorConfig:
+def anchor_config(task, mixer: str = "vdn") -> VDNAnchorConfig:
     """The anchor of issue 9 (16 worlds x 25 steps per batch, 100 gradient steps per batch)."""
-    return VDNAnchorConfig(steps_per_batch=min(25, task.config.max_steps))
+    return VDNAnchorConfig(mixer=mixer, steps_per_batch=min(25, task.config.max_steps))
 
 
 def _atomic_json(obj, path: Path) -> None:
@@ -216,11 +220,11 @@ def _up_to(curve: dict, episodes: int) -> dict:
     return {**curve, "episodes": curve["episodes"][:keep], "returns": curve["returns"][:keep], "train": train}
 
 
-def run_anchor(cfg: Config, task_name: str, seed: int) -> dict:
-    """The TorchRL-components VDN anchor on the same budget (one-world episodes of the task's length)."""
+def run_anchor(cfg: Config, task_name: str, method: str, seed: int) -> dict:
+    """A TorchRL-components anchor (VDN or IQL) on the same budget (one-world episodes of the task's length)."""
     torch.set_num_threads(cfg.threads)
     task = make_study_task(cfg, task_name)
-    workdir = Path(cfg.outdir) / "runs" / task_name / "anchor-vdn" / f"seed{seed}"
+    workdir = Path(cfg.outdir) / "runs" / task_name / method / f"seed{seed}"
     workdir.mkdir(parents=True, exist_ok=True)
     curve_path = workdir / "curve.json"
     if curve_path.exists():  # a finished run (not resumable mid-way): reuse it if it is long enough
@@ -228,7 +232,7 @@ def run_anchor(cfg: Config, task_name: str, seed: int) -> dict:
         if curve["episodes"][-1] >= cfg.episodes:
             return _up_to(curve, cfg.episodes)
     limit = task.config.max_steps
-    anchor = anchor_config(task)
+    anchor = anchor_config(task, ANCHORS[method])
     every = cfg.eval_every * limit  # frames between evaluations (parse_config checked the multiple)
     returns = []
 
@@ -252,8 +256,8 @@ def run_anchor(cfg: Config, task_name: str, seed: int) -> dict:
 
 
 def run_one(cfg: Config, task_name: str, method: str, seed: int) -> dict:
-    if method == "anchor-vdn":
-        return run_anchor(cfg, task_name, seed)
+    if method in ANCHORS:
+        return run_anchor(cfg, task_name, method, seed)
     return run_dcg(cfg, task_name, method, seed)
 
 
@@ -322,14 +326,16 @@ def write_report(cfg: Config, summary: dict, refs: dict, results: dict, outdir: 
         f"# Learning study: greedy normalised score (0 = stop, 1 = scripted) on {cfg.eval_worlds} fixed worlds "
         f"(seed {cfg.eval_seed}), mean [95% bootstrap CI] over {len(seeds)} seed(s)",
         "",
-        "| task | stop | random | scripted | scripted: targets covered |",
-        "|---|---|---|---|---|",
+        "| task | stop | random | scripted | scripted: targets covered | nearest-target (no coordination) "
+        "| nearest-target normalised |",
+        "|---|---|---|---|---|---|---|",
     ]
     for task in split(cfg.tasks):
         r = refs[task]
         lines.append(
             f"| {task} | {r['stop']:.1f} | {r['random']:.1f} | {r['scripted']:.1f} | "
-            f"{100 * r.covered['scripted'].mean():.0f} % |"
+            f"{100 * r.covered['scripted'].mean():.0f} % | {r['nearest']:.1f} | "
+            f"{normalised_score(r['nearest'], r['stop'], r['scripted']):.2f} |"
         )
     header = ["task", "method", *[f"@ {e}" for e in shown], f"raw @ {cfg.episodes}", "run time (s)"]
     lines += ["", "| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]

@@ -178,6 +178,50 @@ def test_vdn_loss_equals_the_hand_computed_td0_error():
     assert grads and all(g is not None for g in grads) and any(g.abs().sum() > 0 for g in grads)
 
 
+def test_iql_loss_is_each_agents_own_hand_computed_td0_error_on_the_team_reward():
+    gamma = 0.9
+    env = PAIR_TASK.make_env(batch_size=[2], seed=0)
+    cfg = VDNAnchorConfig(mixer="iql", hidden_size=16, gamma=gamma, reward_loc=0.0, reward_scale=1.0)
+    parts = build_anchor(env, cfg)
+    assert parts.mixer is None
+    hand = _hand_batch()
+    batch = replay_batch(hand, [k for k in hand.keys(True, True)], cfg)  # the per-agent copies
+    mlp = parts.qnet[0].module
+
+    with torch.no_grad():
+        q = mlp(batch["agents", "observation"])  # [B, N, A]
+        q_taken = q.gather(-1, batch["agents", "action"].unsqueeze(-1)).squeeze(-1)  # [B, N]: no sum
+        q_next = mlp(batch["next", "agents", "observation"])
+        q_next = q_next.masked_fill(~batch["next", "agents", "action_mask"], -math.inf).amax(-1)  # [B, N]
+        not_terminal = (~hand["next", "terminated"]).float()  # [B, 1]: the same for both agents
+        target = hand["next", "reward"] + gamma * not_terminal * q_next  # the team reward, each agent
+        expected = (q_taken - target).pow(2).mean()
+
+    torch.testing.assert_close(parts.loss(batch)["loss"], expected)
+
+
+def test_replay_batch_copies_the_team_reward_and_ends_to_every_agent_for_iql():
+    env = PAIR_TASK.make_env(batch_size=[2], seed=0)
+    cfg = VDNAnchorConfig(mixer="iql", reward_loc=40.0, reward_scale=4.0)
+    parts = build_anchor(env, cfg)
+    data = env.rollout(3, parts.policy, break_when_any_done=False)  # [2, 3]
+    flat = replay_batch(data, parts.replay_keys, cfg)
+    signal = (data["next", "reward"].reshape(6, 1) - 40.0) / 4.0
+    torch.testing.assert_close(flat["next", "agents", "reward"], signal[:, None].expand(6, 2, 1))
+    for key in ("done", "terminated"):
+        assert torch.equal(
+            flat["next", "agents", key], data["next", key].reshape(6, 1)[:, None].expand(6, 2, 1)
+        )
+    assert ("agents", "reward") not in data["next"].keys(True)  # data itself is left unchanged
+
+
+def test_iql_anchor_trains_and_is_reproducible():
+    a = _train(task=PAIR_TASK, mixer="iql", seed=2)
+    b = _train(task=PAIR_TASK, mixer="iql", seed=2)
+    assert a.evaluations == b.evaluations and [m["loss"] for m in a.metrics] == [m["loss"] for m in b.metrics]
+    assert all(math.isfinite(m["loss"]) and math.isfinite(m["q_tot"]) for m in a.metrics)
+
+
 def test_exploration_stays_within_the_action_mask():
     env = PAIR_TASK.make_env(batch_size=[64], seed=0)
     parts = build_anchor(env, VDNAnchorConfig(hidden_size=16))  # eps = 1: every action random

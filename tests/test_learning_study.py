@@ -69,7 +69,7 @@ def test_tiny_anchor_run(tmp_path):
         "--tasks",
         "1x1",
         "--methods",
-        "anchor-vdn",
+        "anchor-vdn,anchor-iql",
         "--seeds",
         "0",
         "--episodes",
@@ -80,7 +80,13 @@ def test_tiny_anchor_run(tmp_path):
     result = _run(*args, "--max-steps", "25", "--eval-worlds", "4", "--outdir", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
     md = (tmp_path / "study.md").read_text()
-    assert "| 1x1 | anchor-vdn |" in md
+    rows = {
+        line.split(" | ")[1]: line.split(" | ")[2:-1]
+        for line in md.splitlines()
+        if line.startswith("| 1x1 | anchor")
+    }
+    # One agent: VDN's sum is the agent's own Q, so IQL is the same learner (same numbers).
+    assert set(rows) == {"anchor-vdn", "anchor-iql"} and rows["anchor-vdn"] == rows["anchor-iql"]
     assert not (tmp_path / "study_trajectories.png").exists()  # only drawn for dcg
 
 

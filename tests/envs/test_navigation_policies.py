@@ -18,6 +18,7 @@ from c3f.envs.navigation import (
     NavigationConfig,
     NavigationEnv,
     NavigationParallelEnv,
+    NearestTargetPolicy,
     RandomPolicy,
     StopPolicy,
     reference_returns,
@@ -111,6 +112,27 @@ def test_scripted_matches_the_closest_pair_first():
         assert actions_of(GreedyAssignmentPolicy(cfg), env_with_targets(cfg, targets)[1]) == [
             [expected[i] for i in order]
         ]
+
+
+def test_nearest_target_team_does_not_split_a_shared_nearest_target():
+    # The case above: P is the nearest target of both A (1.0 vs 1.2) and B (0.5 vs 1.92), so the
+    # uncoordinated team sends both to P: A east, B west -- where the matching sent A north.
+    cfg = NavigationConfig(
+        robot_types=("turtlebot3", "epuck"),
+        start_positions=((0.0, 0.0), (1.5, 0.0)),
+        start_headings=(0.0, 0.0),
+        n_targets=2,
+    )
+    td = env_with_targets(cfg, [[[1.0, 0.0], [0.0, 1.2]]])[1]
+    assert actions_of(NearestTargetPolicy(cfg), td) == [[EAST, WEST]]
+    assert actions_of(GreedyAssignmentPolicy(cfg), td) == [[NORTH, WEST]]
+    # Two robots with different nearest targets: nothing to coordinate, the two teams agree.
+    td = env_with_targets(cfg, [[[0.0, 1.2], [1.5, -1.0]]])[1]
+    assert actions_of(NearestTargetPolicy(cfg), td) == actions_of(GreedyAssignmentPolicy(cfg), td)
+    with pytest.raises(
+        ValueError, match=r"assignment='hungarian'; expected one of \('matching', 'nearest'\)"
+    ):
+        greedy_assignment_actions(td["state"].numpy(), cfg, assignment="hungarian")
 
 
 def test_scripted_stays_on_a_covered_target():
@@ -294,7 +316,7 @@ def test_policies_check_their_inputs():
 def test_reference_returns_are_deterministic_and_ordered():
     a = reference_returns(make_task("navigation", "I"), episodes=3, seed=4)
     b = reference_returns(TASKS["I"], episodes=3, seed=4)
-    assert dict(a) == dict(b) and set(a) == {"stop", "random", "scripted"}
+    assert dict(a) == dict(b) and set(a) == {"stop", "random", "scripted", "nearest"}
     for name in a:
         np.testing.assert_array_equal(a.returns[name], b.returns[name])
         np.testing.assert_array_equal(a.covered[name], b.covered[name])
@@ -309,6 +331,10 @@ def test_reference_returns_are_deterministic_and_ordered():
     np.testing.assert_allclose(a.returns["stop"], 5000.0 - 100 * nearest, rtol=1e-5)
     c = reference_returns("I", episodes=3, seed=5)
     assert not np.array_equal(a.returns["scripted"], c.returns["scripted"])
+    # With one robot there is nothing to assign: the nearest-target team is the scripted team.
+    one = reference_returns("1x1", episodes=3, seed=4)
+    np.testing.assert_array_equal(one.returns["nearest"], one.returns["scripted"])
+    assert not np.array_equal(a.returns["nearest"], a.returns["scripted"])
 
 
 def test_reference_returns_check_their_inputs():

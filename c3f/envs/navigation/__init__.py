@@ -31,6 +31,7 @@ from c3f.envs.navigation.plotting import plot_rollout, plot_trajectories, render
 from c3f.envs.navigation.policies import (
     GreedyAssignmentPolicy,
     NavigationPolicy,
+    NearestTargetPolicy,
     RandomPolicy,
     ReferenceReturns,
     StopPolicy,
@@ -56,6 +57,7 @@ __all__ = [
     "NavigationEnv",
     "NavigationParallelEnv",
     "NavigationPolicy",
+    "NearestTargetPolicy",
     "RandomPolicy",
     "ReferenceReturns",
     "RobotType",

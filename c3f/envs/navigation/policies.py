@@ -1,12 +1,15 @@
 """Reference policies of the navigation env and the reference returns they score.
 
-Three fixed policies bracket what a learner should reach on a task:
+Four fixed policies bracket what a learner should reach on a task:
 
 * :class:`StopPolicy`: every robot takes action 0 and stays at its start pose (the "do nothing"
   floor of a normalised score);
 * :class:`RandomPolicy`: uniform over each robot's available actions;
 * :class:`GreedyAssignmentPolicy`: a scripted team that matches robots to targets greedily and
-  drives each robot there with axis-aligned heading commands (the reference of a normalised score).
+  drives each robot there with axis-aligned heading commands (the reference of a normalised score);
+* :class:`NearestTargetPolicy`: the same driving, but every robot heads for its own nearest target,
+  whether or not a teammate heads there too -- the scripted team without coordination. What it
+  scores between stop and scripted is how much of a task a team reaches with no assignment at all.
 
 Each policy is a :class:`~tensordict.nn.TensorDictModuleBase` for the TorchRL
 :class:`~c3f.envs.navigation.NavigationEnv` (any batch size ``[*B]``; it reads ``"state"`` and
@@ -15,7 +18,7 @@ Each policy is a :class:`~tensordict.nn.TensorDictModuleBase` for the TorchRL
 action dict with :meth:`NavigationPolicy.pettingzoo_actions`. Both front-ends go through the same
 :meth:`NavigationPolicy.actions` on ``[B, S]`` states and ``[B, N, A]`` masks in slot order.
 
-:func:`reference_returns` rolls the three out on fixed, seeded evaluation worlds.
+:func:`reference_returns` rolls the four out on fixed, seeded evaluation worlds.
 
 Examples:
     >>> from c3f.envs import make_task
@@ -49,6 +52,7 @@ __all__ = [
     "POLICIES",
     "GreedyAssignmentPolicy",
     "NavigationPolicy",
+    "NearestTargetPolicy",
     "RandomPolicy",
     "ReferenceReturns",
     "StopPolicy",
@@ -278,6 +282,17 @@ def _greedy_matching(distance: np.ndarray) -> np.ndarray:
     return assigned
 
 
+def _nearest_targets(distance: np.ndarray) -> np.ndarray:
+    """Each robot's own nearest allowed target in ``[B, N, T]`` distances (``inf``: not allowed),
+    regardless of the others' (ties: the lower target). int64 ``[B, N]``, ``-1`` for none."""
+    nearest = distance.argmin(axis=2)
+    return np.where(np.isfinite(distance.min(axis=2)), nearest, -1)
+
+
+#: How a scripted team assigns targets: by name, a function of ``[B, N, T]`` distances.
+ASSIGNMENTS = {"matching": _greedy_matching, "nearest": _nearest_targets}
+
+
 def _gaps(
     config: NavigationConfig,
     points: np.ndarray,
@@ -306,13 +321,16 @@ def greedy_assignment_actions(
     arrive_radius: float | None = None,
     deadband: float = 0.1,
     margin: float = 0.03,
+    assignment: str = "matching",
 ) -> np.ndarray:
     """The scripted team's joint action in ``B`` worlds, from their global states alone.
 
-    1. Assignment: the closest (live robot, valid target) pair is matched first, then the closest
-       pair among the remaining robots and targets, and so on (greedy matching; ties go to the
-       lower slot, then the lower target). Covered targets take part: eq. (6) keeps charging the
-       distance to every target, so a robot should stay at the target it reached.
+    1. Assignment (``assignment="matching"``): the closest (live robot, valid target) pair is
+       matched first, then the closest pair among the remaining robots and targets, and so on
+       (greedy matching; ties go to the lower slot, then the lower target). Covered targets take
+       part: eq. (6) keeps charging the distance to every target, so a robot should stay at the
+       target it reached. With ``assignment="nearest"`` every robot takes its own nearest valid
+       target instead, so several robots may share one (no coordination).
     2. Motion: a robot stops within ``arrive_radius`` of its target (or within
        ``config.cover_radius`` when no heading that gets it closer is free), and when it has no
        target. Otherwise it takes the first free one of these heading commands:
@@ -338,6 +356,7 @@ def greedy_assignment_actions(
         arrive_radius: m; default half of ``config.cover_radius`` (closer is worth more in eq. (6)).
         deadband: m; see step 2.
         margin: m; see step 2.
+        assignment: ``"matching"`` or ``"nearest"`` (step 1).
 
     Returns:
         int64 ``[B, N]``; 0 for empty slots.
@@ -351,6 +370,8 @@ def greedy_assignment_actions(
         'down'
     """
     cfg = _check_config(config)
+    if assignment not in ASSIGNMENTS:
+        raise ValueError(f"assignment={assignment!r}; expected one of {tuple(ASSIGNMENTS)}")
     state = np.asarray(state, dtype=np.float64)
     if state.ndim != 2 or state.shape[1] != cfg.state_dim:
         raise ValueError(
@@ -372,7 +393,7 @@ def greedy_assignment_actions(
     # 1. Who goes where.
     offset_all = target_position[:, None, :, :] - position[:, :, None, :]  # [B, N, T, 2]
     distance = np.linalg.norm(offset_all, axis=-1)
-    assigned = _greedy_matching(np.where(alive[:, :, None] & valid[:, None, :], distance, np.inf))
+    assigned = ASSIGNMENTS[assignment](np.where(alive[:, :, None] & valid[:, None, :], distance, np.inf))
     offset = np.take_along_axis(offset_all, np.maximum(assigned, 0)[:, :, None, None], axis=2)[:, :, 0]
     to_go = np.linalg.norm(offset, axis=-1)
 
@@ -462,6 +483,9 @@ class GreedyAssignmentPolicy(NavigationPolicy):
         torch.Size([2, 3, 1])
     """
 
+    #: The target assignment of step 1 of :func:`greedy_assignment_actions`.
+    assignment = "matching"
+
     def __init__(
         self,
         config: NavigationConfig,
@@ -485,8 +509,25 @@ class GreedyAssignmentPolicy(NavigationPolicy):
             arrive_radius=self.arrive_radius,
             deadband=self.deadband,
             margin=self.margin,
+            assignment=self.assignment,
         )
         return torch.from_numpy(action)
+
+
+class NearestTargetPolicy(GreedyAssignmentPolicy):
+    """The scripted team without coordination: every robot drives (as
+    :class:`GreedyAssignmentPolicy` does) to its own nearest target, even when a teammate heads
+    for the same one. A learner at this policy's level has learned to navigate but not to split
+    the targets; the rest of the way to the scripted team is assignment.
+
+    Examples:
+        >>> from c3f.envs.navigation import NavigationEnv, TASKS
+        >>> env = NavigationEnv(TASKS["2x2"], batch_size=[2], seed=0)
+        >>> NearestTargetPolicy(TASKS["2x2"])(env.reset())["agents", "action"].shape
+        torch.Size([2, 2])
+    """
+
+    assignment = "nearest"
 
 
 #: The reference policies by the names :func:`reference_returns` reports them under.
@@ -494,6 +535,7 @@ POLICIES: dict[str, type[NavigationPolicy]] = {
     "stop": StopPolicy,
     "random": RandomPolicy,
     "scripted": GreedyAssignmentPolicy,
+    "nearest": NearestTargetPolicy,
 }
 
 
@@ -502,7 +544,7 @@ POLICIES: dict[str, type[NavigationPolicy]] = {
 class ReferenceReturns(Mapping):
     """What :func:`reference_returns` measured: a mapping policy name -> mean episode return.
 
-    ``dict(refs)`` is ``{"stop": ..., "random": ..., "scripted": ...}`` (floats); the per-world
+    ``dict(refs)`` is ``{"stop": ..., "random": ..., "scripted": ..., "nearest": ...}`` (floats); the per-world
     numbers are in the attributes, each a dict policy name -> float64 array ``[episodes]``.
 
     Attributes:
@@ -588,7 +630,8 @@ def rollout_episode(env: NavigationEnv, policy: TensorDictModuleBase) -> dict[st
 
 
 def reference_returns(task_or_config: Any, episodes: int = 16, seed: int = 0) -> ReferenceReturns:
-    """Rolls the stop, random and scripted policies out on the same ``episodes`` seeded worlds.
+    """Rolls the stop, random, scripted and nearest-target policies out on the same ``episodes``
+    seeded worlds.
 
     One batched :class:`~c3f.envs.navigation.NavigationEnv` of ``episodes`` worlds per policy,
     seeded ``seed`` (world ``k`` gets ``seed + k``, so every policy sees the same targets); the
@@ -601,13 +644,13 @@ def reference_returns(task_or_config: Any, episodes: int = 16, seed: int = 0) ->
         seed: an int.
 
     Returns:
-        a :class:`ReferenceReturns`: ``refs["stop"]``, ``refs["random"]``, ``refs["scripted"]``
-        are mean returns; ``refs.returns``, ``refs.covered``, ``refs.collisions`` per world.
+        a :class:`ReferenceReturns`: ``refs["stop"]``, ``refs["random"]``, ``refs["scripted"]``,
+        ``refs["nearest"]`` are mean returns; ``refs.returns``, ``refs.covered``, ``refs.collisions`` per world.
 
     Examples:
         >>> refs = reference_returns("I", episodes=2, seed=0)
         >>> sorted(refs), refs.covered["scripted"].shape
-        (['random', 'scripted', 'stop'], (2,))
+        (['nearest', 'random', 'scripted', 'stop'], (2,))
         >>> refs["stop"] < refs["scripted"]
         True
     """
