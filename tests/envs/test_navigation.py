@@ -66,7 +66,7 @@ def test_table_one_tasks_and_sequences():
     assert counts == {
         "I": (1, 4, 5), "II": (2, 3, 5), "III": (3, 2, 5), "IV": (4, 1, 5),
         "V": (1, 7, 8), "VI": (3, 5, 8), "VII": (5, 3, 8), "VIII": (7, 1, 8),
-        "1x1": (1, 0, 1), "2x2": (2, 0, 2),  # the diagnostic tasks
+        "1x1": (1, 0, 1), "1x2": (1, 0, 2), "2x1": (2, 0, 1), "2x2": (2, 0, 2),  # the diagnostic tasks
     }  # fmt: skip
     assert SEQUENCES == {
         1: (("I", "II", "III"), "IV"),

@@ -81,10 +81,12 @@ _TABLE_I = {
     "VII": (5, 3, 8),
     "VIII": (7, 1, 8),
 }
-#: The smallest cases for diagnosing learning: one TurtleBot3 / one target (DCG reduces to a DRQN),
-#: two TurtleBot3s / two targets (the smallest team that must split the targets).
-_DIAGNOSTIC = {"1x1": (1, 0, 1), "2x2": (2, 0, 2)}
-#: Table I's tasks I-VIII, then the diagnostic tasks "1x1" and "2x2"; all share the observation
+#: The smallest cases for diagnosing learning, "<robots>x<targets>" (TurtleBot3s only): one robot /
+#: one target (DCG reduces to a DRQN); one robot / two targets (more targets, no teammate); two
+#: robots / one target (a teammate, nothing to split); two robots / two targets (the smallest team
+#: that must split the targets).
+_DIAGNOSTIC = {"1x1": (1, 0, 1), "1x2": (1, 0, 2), "2x1": (2, 0, 1), "2x2": (2, 0, 2)}
+#: Table I's tasks I-VIII, then the diagnostic tasks "1x1" .. "2x2"; all share the observation
 #: and state sizes (``max_robots = max_targets = 8``).
 TASKS: dict[str, NavigationConfig] = {
     name: team_task(*counts) for name, counts in {**_TABLE_I, **_DIAGNOSTIC}.items()
