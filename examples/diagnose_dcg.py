@@ -8,8 +8,15 @@ normalised by the stop / scripted reference policies on the same worlds. At the 
 of the greedy policy's values is measured on those worlds: the mean Q of the actions it takes vs their
 Monte-Carlo return (TD(1) targets on the same episodes, in the learning signal's units).
 
+Two changes of the data rather than of the learner test exploration and observability:
+``--scripted-worlds M`` makes the first ``M`` worlds of every poll act by the scripted team
+(``GreedyAssignmentPolicy``), so the replay always holds coordinated episodes (Q-learning is off-policy:
+if the learner still does not coordinate, exploration is not what stops it); ``--comm-radius R``
+lets every robot see its teammates within ``R`` m (the tasks: 2 m).
+
 The numbers of ``docs/learning.md`` come from this script (seed 0). Run:
     python examples/diagnose_dcg.py --task 1x1 --variants before,target10,target10_shaping,fast [--episodes 200]
+    python examples/diagnose_dcg.py --task 2x2 --variants chosen --eval-every 40 --scripted-worlds 3
 """
 
 from __future__ import annotations
@@ -19,11 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ValueEstimators
 
 from c3f.envs import make_task
-from c3f.envs.navigation.policies import reference_returns
+from c3f.envs.navigation.policies import GreedyAssignmentPolicy, reference_returns
 from c3f.evaluation import normalised_score
 from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer, greedy_returns
 from c3f.meta.training import episode_collector
@@ -65,7 +74,40 @@ VARIANTS: dict[str, dict] = {
     "chosen_hard10": {**CHOSEN, "target_update": "hard", "target_update_episodes": 10},
     "chosen_empty_graph": {**CHOSEN, "graph": "empty"},
     "chosen_u16": {**CHOSEN, "updates_per_episode": 16},
+    "chosen_eps_end0": {**CHOSEN, "eps_end": 0.0},
 }
+
+
+class ScriptedWorlds(TensorDictModuleBase):
+    """Overrides the actions of the first ``worlds`` worlds of a batch by the scripted team's."""
+
+    def __init__(self, config, worlds: int) -> None:
+        super().__init__()
+        self.scripted, self.worlds = GreedyAssignmentPolicy(config), worlds
+        self.in_keys = ["state", ("agents", "action_mask"), ("agents", "action")]
+        self.out_keys = [("agents", "action")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(("agents", "action")).clone()
+        m = self.worlds
+        action[:m] = self.scripted.actions(
+            tensordict.get("state")[:m], tensordict.get(("agents", "action_mask"))[:m]
+        )
+        tensordict.set(("agents", "action"), action)
+        return tensordict
+
+
+class ScriptedWorldsTrainer(SubTaskTrainer):
+    """The trainer, collecting with :class:`ScriptedWorlds` after the DCG actor (the actor still
+    computes its recurrent state; the env records the actions actually taken)."""
+
+    scripted_worlds = 0
+
+    def _collector(self, parts, env, limit):
+        if not self.scripted_worlds:
+            return super()._collector(parts, env, limit)
+        policy = TensorDictSequential(parts.actor, ScriptedWorlds(self.tasks[0].config, self.scripted_worlds))
+        return episode_collector(parts, env, limit, self.config.episodes_per_poll, policy=policy)
 
 
 def overestimation(method: DCGMethod, state: dict, task) -> tuple[float, float]:
@@ -106,6 +148,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-steps", type=int, default=0, help="episode length override (0: the task's)")
     parser.add_argument("--hidden-size", type=int, default=0, help="GRU size override (0: 64)")
+    parser.add_argument(
+        "--scripted-worlds", type=int, default=0, help="worlds per poll driven by the scripted team"
+    )
+    parser.add_argument(
+        "--comm-radius", type=float, default=0.0, help="teammate visibility override, m (0: the task's)"
+    )
     parser.add_argument("--outdir", default="runs/diagnose_dcg")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -117,6 +165,11 @@ def main() -> None:
     task = make_task("navigation", args.task)
     if args.max_steps:
         task = task.replace_config(max_steps=args.max_steps)
+    if args.comm_radius:
+        task = task.replace_config(comm_radius=args.comm_radius)
+    suffix = (f"_scripted{args.scripted_worlds}" if args.scripted_worlds else "") + (
+        f"_comm{args.comm_radius:g}" if args.comm_radius else ""
+    )
     refs = reference_returns(task, episodes=EVAL_WORLDS, seed=EVAL_SEED)
     print(
         f"task {args.task}: stop {refs['stop']:.1f}, random {refs['random']:.1f}, scripted {refs['scripted']:.1f}"
@@ -137,21 +190,28 @@ def main() -> None:
             parser.error(
                 f"--eval-every {args.eval_every}; variant {name} needs a multiple of its episodes per poll"
             )
-        checkpoint = Path(args.outdir) / args.task / f"{name}_seed{args.seed}.pt"
+        k = method.config.episodes_per_poll
+        if args.scripted_worlds and not (k > 1 and 0 < args.scripted_worlds <= k):
+            parser.error(
+                f"--scripted-worlds {args.scripted_worlds}; expected 0, or 1 .. the episodes per poll ({k}) "
+                f"of variant {name} when it collects several worlds per poll"
+            )
+        checkpoint = Path(args.outdir) / args.task / f"{name}{suffix}_seed{args.seed}.pt"
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(args.seed)  # the trainer's init
         params = method.build(task.make_env()).loss.value_network_params.data
         scores = []
         for stop in [0, *stops]:
             if stop:
-                trainer = SubTaskTrainer(
+                trainer = ScriptedWorldsTrainer(
                     task, method, episodes=stop, seed=args.seed, checkpoint_path=checkpoint
                 )
+                trainer.scripted_worlds = args.scripted_worlds
                 params = trainer.run().params
             returns = greedy_returns(method, params, task, worlds=EVAL_WORLDS, seed=EVAL_SEED)
             scores.append(normalised_score(float(np.mean(returns)), refs["stop"], refs["scripted"]))
         q, mc = overestimation(method, torch.load(checkpoint, weights_only=True), task)
-        print(f"| {name} | " + " | ".join(f"{s:.2f}" for s in scores) + f" | {q:.2f} | {mc:.2f} |")
+        print(f"| {name}{suffix} | " + " | ".join(f"{s:.2f}" for s in scores) + f" | {q:.2f} | {mc:.2f} |")
 
 
 if __name__ == "__main__":

@@ -42,3 +42,34 @@ def test_diagnose_dcg_tiny_run_prints_scores_and_overestimation(tmp_path):
         assert all(math.isfinite(v) for v in values) and abs(values[-1]) < 50, values
     # both start from the same init (seed 0): the same score before training
     assert rows[0][1].split(" | ")[0] == rows[1][1].split(" | ")[0]
+
+
+def test_diagnose_dcg_scripted_worlds_change_the_data_not_the_init(tmp_path):
+    common = [
+        "--task",
+        "2x2",
+        "--variants",
+        "chosen",
+        "--episodes",
+        "20",
+        "--eval-every",
+        "10",
+        "--max-steps",
+        "20",
+    ]
+    common += ["--hidden-size", "8", "--outdir", str(tmp_path)]
+    rows = {}
+    for extra in ([], ["--scripted-worlds", "3"]):
+        out = _run("diagnose_dcg.py", *common, *extra)
+        rows.update(re.findall(r"^\| (chosen\S*) \| (.*) \|$", out, re.M))
+    assert set(rows) == {"chosen", "chosen_scripted3"}, rows
+    plain, scripted = ([float(v) for v in rows[k].split(" | ")] for k in ("chosen", "chosen_scripted3"))
+    assert plain[0] == scripted[0]  # the same init
+    assert plain[1:] != scripted[1:]  # other episodes in the replay: another learner
+    bad = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "diagnose_dcg.py"), *common, "--scripted-worlds", "11"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert bad.returncode == 2 and "--scripted-worlds 11" in bad.stderr

@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase, pad
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ExplorationType, StepCounter
@@ -399,16 +400,22 @@ def atomic_save(obj: Any, path: Path) -> None:
 
 
 def episode_collector(
-    parts: Components, env: EnvBase, limit: int, episodes: int, **collector_kwargs: Any
+    parts: Components,
+    env: EnvBase,
+    limit: int,
+    episodes: int,
+    policy: TensorDictModuleBase | None = None,
+    **collector_kwargs: Any,
 ) -> Collector:
     """A TorchRL ``Collector`` yielding ``episodes`` whole episodes (at most ``limit`` steps each)
     per iteration, one per world of the batched ``env`` (``batch_size=[episodes]``; unbatched for
     one), as ``[episodes, T_max]`` with ``("collector", "mask")``; every iteration starts from a
-    reset."""
+    reset. ``policy`` acts (default: ``parts.actor``); a replacement must still write what the
+    actor writes (e.g. ``parts.actor`` followed by a module that overrides some actions)."""
     # The StepCounter truncates at the limit, so every world's episode fits one poll of `limit` steps.
     return Collector(
         parts.acting_env(env, limit),
-        parts.actor,
+        parts.actor if policy is None else policy,
         frames_per_batch=episodes * limit,
         total_frames=-1,
         reset_at_each_iter=True,

@@ -348,3 +348,36 @@ def test_a_checkpoint_of_another_poll_size_is_refused(tmp_path):
     SubTaskTrainer(_nav(), _method(episodes_per_poll=2), episodes=2, seed=0, checkpoint_path=path).run()
     with pytest.raises(ValueError, match="episodes_per_poll=2; this run has episodes_per_poll=1"):
         SubTaskTrainer(_nav(), _method(), episodes=4, seed=0, checkpoint_path=path).run()
+
+
+def test_episode_collector_acts_with_the_policy_it_is_given():
+    from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+
+    from c3f.meta.training import episode_collector
+
+    class StopWorldZero(TensorDictModuleBase):
+        in_keys = [("agents", "action")]
+        out_keys = [("agents", "action")]
+
+        def forward(self, td):
+            action = td.get(("agents", "action")).clone()
+            action[0] = 0
+            return td.set(("agents", "action"), action)
+
+    task = make_task("navigation", "2x2")
+    method = DCGMethod(DCGConfig(hidden_size=8))  # epsilon 1 at the start: random actions
+    env = task.make_env(batch_size=[3])
+    parts = method.build(env)
+    for policy, stopped in ((None, False), (TensorDictSequential(parts.actor, StopWorldZero()), True)):
+        torch.manual_seed(0)
+        collector = episode_collector(parts, env, 10, 3, policy=policy)
+        collector.env.set_seed(5, static_seed=True)
+        data = next(iter(collector))
+        collector.shutdown()
+        actions = data["agents", "action"][0]
+        assert bool((actions == 0).all()) is stopped
+        # the env executed the actions: world 0's robots stay where they started iff they stop
+        layout = task.config.state_layout()["robots"]
+        start, end = data["state"][0, 0, layout], data["next", "state"][0, -1, layout]
+        assert torch.equal(start, end) is stopped
+        assert not (data["agents", "action"][1:] == 0).all()
