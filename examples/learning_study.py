@@ -14,6 +14,7 @@ Methods (``--methods``, comma-separated):
   10 episodes per poll, 4 gradient steps per episode, Polyak targets, Adam);
 * ``dcg-no-shaping``: the same without the potential-based shaping;
 * ``vdn-graph``: the same settings on the empty coordination graph (utilities only: VDN with a GRU);
+* ``dcg-gru128``: the chosen settings with a history encoder (GRU) of width 128 instead of ``--hidden-size``;
 * ``dcg-reference``: the settings the recipe used before this study (the reference's: one gradient step
   on 32 episodes per episode, hard target copy every 200 episodes, RMSprop, no shaping);
 * ``anchor-vdn``: the anchor built from TorchRL's own components only (``c3f.anchors``: shared
@@ -68,7 +69,7 @@ from c3f.meta.presets import navigation_dcg_config  # noqa: E402
 
 #: The anchors' methods and their mixer (c3f.anchors); every other method is DCG-family.
 ANCHORS = {"anchor-vdn": "vdn", "anchor-iql": "iql"}
-METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-reference", *ANCHORS)
+METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-gru128", "dcg-reference", *ANCHORS)
 
 
 @dataclass
@@ -153,6 +154,8 @@ def dcg_config(cfg: Config, method: str, task) -> DCGConfig:
         return dataclasses.replace(chosen, potential_shaping=0.0)
     if method == "vdn-graph":
         return dataclasses.replace(chosen, graph="empty")
+    if method == "dcg-gru128":
+        return dataclasses.replace(chosen, hidden_size=128)
     if method == "dcg-reference":  # the recipe's settings before this study (eq. (6) offset removed)
         return DCGConfig(
             hidden_size=cfg.hidden_size,
@@ -286,17 +289,21 @@ def _cell(values: np.ndarray, cfg: Config, digits: int = 2) -> str:
     return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+#: Issue 9's goals: the normalised score after 200 episodes (the other tasks are diagnostic steps).
+GOALS_AT_200 = {"1x1": 0.9, "I": 0.7, "V": 0.7}
+
+
 def goal_lines(cfg: Config, summary: dict) -> list[str]:
     """The goals of issue 9, checked on the mean over seeds."""
     lines = []
     for task in split(cfg.tasks):
-        if (task, "dcg") not in summary:
+        if (task, "dcg") not in summary or task not in GOALS_AT_200:
             continue
         episodes, s, _ = summary[task, "dcg"]
         mean = s.mean(axis=0)
         at = {e: m for e, m in zip(episodes, mean, strict=True)}
         if 200 in at:
-            target = 0.9 if task == "1x1" else 0.7
+            target = GOALS_AT_200[task]
             verdict = "met" if at[200] >= target else "NOT met"
             lines.append(f"- {task}: dcg @ 200 episodes = {at[200]:.2f} (goal >= {target}): {verdict}")
             if (task, "anchor-vdn") in summary and task != "1x1":
