@@ -10,6 +10,6 @@ $PY examples/learning_study.py --tasks 1x1,2x2,V --methods dcg,vdn-graph,anchor-
 $PY examples/learning_study.py --tasks I --methods dcg,anchor-vdn --episodes 1000 --jobs 2 --outdir $OUT --report step3_task_I_1000
 # Session 2: from one robot to a team (1x2, 2x1), the IQL anchor, the GRU-128 lead, a 2x2 plateau check.
 $PY examples/learning_study.py --tasks 1x1,1x2,2x1,2x2,I,V --methods dcg,vdn-graph,anchor-vdn,anchor-iql --episodes 200 --jobs 2 --outdir $OUT --report step4_small_cases_iql_200
-$PY examples/learning_study.py --tasks 2x2,I --methods dcg,dcg-gru128,anchor-vdn --episodes 200 --jobs 2 --outdir $OUT --report step5_gru128_200
+$PY examples/learning_study.py --tasks 2x2,I,V --methods dcg,dcg-gru128,anchor-vdn,vdn-graph --episodes 200 --jobs 2 --outdir $OUT --report step5_gru128_200
 # Checkpoints written before episodes_per_poll was recorded are not resumed: a fresh outdir for 1000 episodes.
 $PY examples/learning_study.py --tasks 2x2 --methods dcg --seeds 0 --episodes 1000 --jobs 2 --outdir runs/learning_study_2x2_1000 --report step6_2x2_seed0_1000
