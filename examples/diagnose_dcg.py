@@ -99,9 +99,12 @@ class ScriptedWorlds(TensorDictModuleBase):
 
 class ScriptedWorldsTrainer(SubTaskTrainer):
     """The trainer, collecting with :class:`ScriptedWorlds` after the DCG actor (the actor still
-    computes its recurrent state; the env records the actions actually taken)."""
+    computes its recurrent state; the env records the actions actually taken). ``scripted_worlds=0``:
+    the plain trainer."""
 
-    scripted_worlds = 0
+    def __init__(self, *args, scripted_worlds: int = 0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.scripted_worlds = scripted_worlds
 
     def _collector(self, parts, env, limit):
         if not self.scripted_worlds:
@@ -204,9 +207,13 @@ def main() -> None:
         for stop in [0, *stops]:
             if stop:
                 trainer = ScriptedWorldsTrainer(
-                    task, method, episodes=stop, seed=args.seed, checkpoint_path=checkpoint
+                    task,
+                    method,
+                    episodes=stop,
+                    seed=args.seed,
+                    checkpoint_path=checkpoint,
+                    scripted_worlds=args.scripted_worlds,
                 )
-                trainer.scripted_worlds = args.scripted_worlds
                 params = trainer.run().params
             returns = greedy_returns(method, params, task, worlds=EVAL_WORLDS, seed=EVAL_SEED)
             scores.append(normalised_score(float(np.mean(returns)), refs["stop"], refs["scripted"]))
