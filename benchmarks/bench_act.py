@@ -41,9 +41,10 @@ from torchrl.collectors import Collector
 from torchrl.envs import StepCounter
 from torchrl.envs.utils import RandomPolicy
 
+from c3f.algorithms import DCG, DCGConfig
 from c3f.envs import task_sequence
-from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer
-from c3f.meta.presets import navigation_dcg_config
+from c3f.meta import SubTaskTrainer, TrainerConfig
+from c3f.meta.presets import navigation_dcg_config, navigation_trainer_config
 
 WARM_UP = 31  # episodes before the buffer holds batch_episodes = 32
 
@@ -73,17 +74,20 @@ def random_policy_episode_s(task, episodes: int) -> float:
     return float(np.mean(times))
 
 
-def settings(name: str, task) -> DCGConfig:
+def settings(name: str, task) -> tuple[DCG, TrainerConfig]:
     if name == "reference":
-        return DCGConfig(hidden_size=64, batch_episodes=32, eps_anneal_steps=10_000)
-    return navigation_dcg_config(task.config, hidden_size=64)
+        return DCG(DCGConfig(hidden_size=64, eps_anneal_steps=10_000)), TrainerConfig(batch_episodes=32)
+    return DCG(navigation_dcg_config(hidden_size=64)), navigation_trainer_config(task.config)
 
 
-def dcg_episode_s(config: DCGConfig, task, episodes: int, seed: int) -> tuple[float, float, int]:
+def dcg_episode_s(
+    setup: tuple[DCG, TrainerConfig], task, episodes: int, seed: int
+) -> tuple[float, float, int]:
     """(collection-only, collection + update) mean episode wall times of a paper-scale DCG run, and
     the number of episodes before its first update."""
+    algorithm, config = setup
     episodes -= episodes % config.episodes_per_poll
-    result = SubTaskTrainer(task, DCGMethod(config), episodes=episodes, seed=seed).run()
+    result = SubTaskTrainer(task, algorithm, config, episodes=episodes, seed=seed).run()
     times = [m["time_s"] for m in result.episode_metrics]
     warm_up = next(i for i, m in enumerate(result.episode_metrics) if m["loss"] == m["loss"])
     # the first poll (collector and env warm-up) is left out of the collection-only mean unless it is

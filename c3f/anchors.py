@@ -63,8 +63,8 @@ from torchrl.modules import EGreedyModule, MultiAgentMLP, QMixer, QValueModule, 
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 from torchrl.objectives.multiagent import QMixerLoss
 
+from c3f._checks import check, is_int, is_real
 from c3f.envs.conventions import env_sizes, episode_limit
-from c3f.meta._checks import check, is_int, is_real
 
 __all__ = [
     "AnchorParts",

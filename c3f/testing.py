@@ -10,7 +10,7 @@ computed separately from the previous messages, normalisation by the mean over *
 actions, beliefs rebuilt with ``index_add_``, and the anytime joint action re-scored with the
 float32 joint value after every iteration. It is written for clarity of comparison, not speed.
 
-:class:`RecordingDCGMethod` and :func:`params_equal` serve the trainer tests.
+:class:`RecordingDCG` and :func:`params_equal` serve the trainer tests.
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from c3f.meta.training import DCGMethod
+from c3f.algorithms.dcg import DCG
 
-__all__ = ["RecordingDCGMethod", "fake_dcg_batch", "params_equal", "reference_joint_q", "reference_max_plus"]
+__all__ = ["RecordingDCG", "fake_dcg_batch", "params_equal", "reference_joint_q", "reference_max_plus"]
 
 
-class RecordingDCGMethod(DCGMethod):
-    """A :class:`~c3f.meta.DCGMethod` that keeps the components it built last (``parts``) and counts
+class RecordingDCG(DCG):
+    """A :class:`~c3f.algorithms.DCG` that keeps the components it built last (``parts``) and counts
     the forward calls of their loss (``loss_calls``)."""
 
     def build(self, env):

@@ -69,12 +69,13 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
+from c3f.algorithms import DCG  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
 from c3f.evaluation import bootstrap_ci, normalised_score  # noqa: E402
-from c3f.meta import DCGMethod, MetaLearner, MetaRates  # noqa: E402
-from c3f.meta.presets import navigation_dcg_config  # noqa: E402
+from c3f.meta import MetaLearner, MetaRates, TrainerConfig  # noqa: E402
+from c3f.meta.presets import navigation_dcg_config, navigation_trainer_config  # noqa: E402
 
 METHODS = ("C3F", "DCG-transfer")
 
@@ -200,22 +201,25 @@ def make_sequence(cfg: Config):
     )
 
 
-def make_method(cfg: Config, fine_tune: bool = False) -> DCGMethod:
+def make_algorithm(cfg: Config, fine_tune: bool = False) -> DCG:
     """DCG for the training runs, or (``fine_tune``) for the meta-test fine-tuning of both methods."""
+    algorithm = DCG(navigation_dcg_config(hidden_size=cfg.hidden_size, eps_anneal_steps=cfg.eps_anneal_steps))
+    if fine_tune:
+        algorithm = algorithm.replace(
+            eps_start=cfg.fine_tune_eps_start, eps_anneal_steps=cfg.fine_tune_eps_anneal_steps
+        )
+    return algorithm
+
+
+def make_trainer_config(cfg: Config) -> TrainerConfig:
+    """The training runs' settings (every phase, both methods)."""
     task = make_sequence(cfg).test_task  # all tasks of a sequence share R_0 and N_max
-    config = navigation_dcg_config(
+    return navigation_trainer_config(
         task.config,
-        hidden_size=cfg.hidden_size,
         batch_episodes=cfg.batch_episodes,
         episodes_per_poll=cfg.episodes_per_poll,
         updates_per_episode=cfg.updates_per_episode,
-        eps_anneal_steps=cfg.eps_anneal_steps,
     )
-    if fine_tune:
-        config = dataclasses.replace(
-            config, eps_start=cfg.fine_tune_eps_start, eps_anneal_steps=cfg.fine_tune_eps_anneal_steps
-        )
-    return DCGMethod(config)
 
 
 def run_dir(cfg: Config) -> Path:
@@ -232,16 +236,17 @@ def run_dir(cfg: Config) -> Path:
 def make_learner(cfg: Config, seed: int, method: str) -> MetaLearner:
     return MetaLearner(
         make_sequence(cfg),
-        make_method(cfg),
+        make_algorithm(cfg),
+        trainer=make_trainer_config(cfg),
         mode=cfg.mode,
-        rates=MetaRates(alpha=cfg.alpha, beta_utility=cfg.beta_utility, beta_payoff=cfg.beta_payoff),
+        rates=MetaRates(alpha=cfg.alpha, beta=cfg.beta_utility, groups={"payoff": cfg.beta_payoff}),
         meta_train_episodes=cfg.meta_train_episodes,
         meta_test_episodes=cfg.meta_test_episodes,
         support_batch_episodes=cfg.meta_batch_episodes,
         query_batch_episodes=cfg.meta_batch_episodes,
         eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes,
-        fine_tune_method=make_method(cfg, fine_tune=True),
+        fine_tune_algorithm=make_algorithm(cfg, fine_tune=True),
         seed=seed,
         workdir=run_dir(cfg) / method / f"seed{seed}",
         checkpoint_every=cfg.checkpoint_every,
@@ -408,12 +413,12 @@ def plot_c3f_rollout(cfg: Config, result: dict, seed: int, path: Path) -> None:
     torch.manual_seed(seed)
     env = task.make_env()
     limit = task.config.max_steps
-    parts = make_method(cfg).build(env)
-    parts.loss.value_network_params.data.update_(result["eval_params"][index].detach())
+    parts = make_algorithm(cfg).build(env)
+    parts.load_params(result["eval_params"][index], target=False)
     env = parts.acting_env(env, limit)
     env.set_seed(seed)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(limit, parts.actor, break_when_any_done=True)
+        rollout = env.rollout(limit, parts.policy, break_when_any_done=True)
     env.close()
     title = (
         f"C3F ({cfg.mode}), task {task.name}, seed {seed}\ngreedy rollout after meta-test episode "

@@ -1,6 +1,6 @@
 """Diagnose DCG learning on a navigation task, smallest case first: one setting change at a time.
 
-Each variant is a set of ``DCGConfig`` changes on top of the settings the recipe used before the learning
+Each variant is a set of ``DCGConfig`` / ``TrainerConfig`` changes on top of the settings the recipe used before the learning
 study (``BEFORE``: the reference's use of the budget, eq. (6)'s constant removed and the signal scaled by
 0.1). For every variant, the run is trained in chunks of ``--eval-every`` episodes (resuming from its
 checkpoint) and, after every chunk, the greedy policy is evaluated on 16 fixed worlds (seed 12345) and
@@ -22,6 +22,7 @@ The numbers of ``docs/learning.md`` come from this script (seed 0). Run:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +32,11 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ValueEstimators
 
+from c3f.algorithms import DCG, DCGConfig
 from c3f.envs import make_task
 from c3f.envs.navigation.policies import GreedyAssignmentPolicy, reference_returns
 from c3f.evaluation import normalised_score
-from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer, greedy_returns
+from c3f.meta import SubTaskTrainer, TrainerConfig, greedy_returns
 from c3f.meta.training import episode_collector
 
 EVAL_WORLDS, EVAL_SEED = 16, 12345
@@ -78,6 +80,13 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+def variant_setup(changes: dict) -> tuple[DCG, TrainerConfig]:
+    """DCG and the trainer settings of a variant (its changes split by the config they belong to)."""
+    trainer_fields = {f.name for f in dataclasses.fields(TrainerConfig)}
+    trainer = TrainerConfig(**{k: v for k, v in changes.items() if k in trainer_fields})
+    return DCG(DCGConfig(**{k: v for k, v in changes.items() if k not in trainer_fields})), trainer
+
+
 class ScriptedWorlds(TensorDictModuleBase):
     """Overrides the actions of the first ``worlds`` worlds of a batch by the scripted team's."""
 
@@ -109,14 +118,16 @@ class ScriptedWorldsTrainer(SubTaskTrainer):
     def _collector(self, parts, env, limit):
         if not self.scripted_worlds:
             return super()._collector(parts, env, limit)
-        policy = TensorDictSequential(parts.actor, ScriptedWorlds(self.tasks[0].config, self.scripted_worlds))
+        policy = TensorDictSequential(
+            parts.policy, ScriptedWorlds(self.tasks[0].config, self.scripted_worlds)
+        )
         return episode_collector(parts, env, limit, self.config.episodes_per_poll, policy=policy)
 
 
-def overestimation(method: DCGMethod, state: dict, task) -> tuple[float, float]:
+def overestimation(algorithm: DCG, trainer_config: TrainerConfig, state: dict, task) -> tuple[float, float]:
     """(mean Q of the greedy policy's actions, mean Monte-Carlo return of them) on the evaluation worlds."""
     env = task.make_env(batch_size=[EVAL_WORLDS])
-    parts = method.build(env)
+    parts = algorithm.build(env)
     parts.loss.value_network_params.data.update_(state["params"])
     parts.loss.target_value_network_params.data.update_(state["target_params"])
     limit = task.config.max_steps
@@ -127,8 +138,8 @@ def overestimation(method: DCGMethod, state: dict, task) -> tuple[float, float]:
     data = next(iter(collector))
     collector.shutdown()
     # The episodes as the trainer stores them (the learning signal), then TD(1) targets on them.
-    trainer = SubTaskTrainer(task, method, episodes=0, seed=0)
-    hidden = parts.value_network.encoder.hidden_key
+    trainer = SubTaskTrainer(task, algorithm, trainer_config, episodes=0, seed=0)
+    (hidden,) = parts.recurrent_keys
     hidden = (hidden,) if isinstance(hidden, str) else tuple(hidden)
     lengths = data.get(("collector", "mask")).sum(-1).tolist()
     items = torch.stack(
@@ -137,7 +148,7 @@ def overestimation(method: DCGMethod, state: dict, task) -> tuple[float, float]:
             for i, n in enumerate(lengths)
         ]
     )
-    parts.loss.make_value_estimator(ValueEstimators.TD1, gamma=method.config.gamma)
+    parts.loss.make_value_estimator(ValueEstimators.TD1, gamma=algorithm.config.gamma)
     out = parts.loss(items)
     return float(out["q_value"]), float(out["target_value"])
 
@@ -188,12 +199,12 @@ def main() -> None:
         }
         if args.hidden_size:
             changes["hidden_size"] = args.hidden_size
-        method = DCGMethod(DCGConfig(**changes))
-        if any(e % method.config.episodes_per_poll for e in stops):
+        algorithm, trainer_config = variant_setup(changes)
+        k = trainer_config.episodes_per_poll
+        if any(e % k for e in stops):
             parser.error(
                 f"--eval-every {args.eval_every}; variant {name} needs a multiple of its episodes per poll"
             )
-        k = method.config.episodes_per_poll
         if args.scripted_worlds and not (k > 1 and 0 < args.scripted_worlds <= k):
             parser.error(
                 f"--scripted-worlds {args.scripted_worlds}; expected 0, or 1 .. the episodes per poll ({k}) "
@@ -202,22 +213,23 @@ def main() -> None:
         checkpoint = Path(args.outdir) / args.task / f"{name}{suffix}_seed{args.seed}.pt"
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(args.seed)  # the trainer's init
-        params = method.build(task.make_env()).loss.value_network_params.data
+        params = algorithm.build(task.make_env()).get_params()
         scores = []
         for stop in [0, *stops]:
             if stop:
                 trainer = ScriptedWorldsTrainer(
                     task,
-                    method,
+                    algorithm,
+                    trainer_config,
                     episodes=stop,
                     seed=args.seed,
                     checkpoint_path=checkpoint,
                     scripted_worlds=args.scripted_worlds,
                 )
                 params = trainer.run().params
-            returns = greedy_returns(method, params, task, worlds=EVAL_WORLDS, seed=EVAL_SEED)
+            returns = greedy_returns(algorithm, params, task, worlds=EVAL_WORLDS, seed=EVAL_SEED)
             scores.append(normalised_score(float(np.mean(returns)), refs["stop"], refs["scripted"]))
-        q, mc = overestimation(method, torch.load(checkpoint, weights_only=True), task)
+        q, mc = overestimation(algorithm, trainer_config, torch.load(checkpoint, weights_only=True), task)
         print(f"| {name}{suffix} | " + " | ".join(f"{s:.2f}" for s in scores) + f" | {q:.2f} | {mc:.2f} |")
 
 

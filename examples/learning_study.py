@@ -21,7 +21,9 @@ Methods (``--methods``, comma-separated):
   ``MultiAgentMLP``, ``VDNMixer``, ``QMixerLoss``, transition replay, 100 gradient steps per 400 frames),
   run on the same budget in one-world episodes (frames / episode length);
 * ``anchor-iql``: the same anchor without a mixer: independent Q-learning, every agent's Q trained by
-  TorchRL's ``DQNLoss`` on the team reward.
+  TorchRL's ``DQNLoss`` on the team reward;
+* ``iql``, ``vdn``, ``qmix``: the baselines of ``c3f.algorithms`` (GRU agents, episode replay) with
+  the same trainer settings as ``dcg`` and the same optimiser and exploration.
 
 Outputs, under ``--outdir`` (basename ``--report``, default ``study``): ``study.md`` (references, then
 the normalised greedy score per method and episode with 95 % percentile-bootstrap CIs over seeds, the raw
@@ -59,17 +61,24 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
+from c3f.algorithms import DCG, Algorithm, DCGConfig, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_return, train_anchor  # noqa: E402
 from c3f.envs import make_task  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
 from c3f.evaluation import bootstrap_ci, normalised_score  # noqa: E402
-from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer, greedy_returns  # noqa: E402
-from c3f.meta.presets import navigation_dcg_config  # noqa: E402
+from c3f.meta import SubTaskTrainer, TrainerConfig, greedy_returns  # noqa: E402
+from c3f.meta.presets import (  # noqa: E402
+    navigation_dcg_config,
+    navigation_q_learning_settings,
+    navigation_trainer_config,
+)
 
-#: The anchors' methods and their mixer (c3f.anchors); every other method is DCG-family.
+#: The anchors' methods and their mixer (c3f.anchors); every other method runs c3f's trainer.
 ANCHORS = {"anchor-vdn": "vdn", "anchor-iql": "iql"}
-METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-gru128", "dcg-reference", *ANCHORS)
+#: The baselines of c3f.algorithms, with DCG's chosen trainer, optimiser and exploration settings.
+BASELINES = ("iql", "vdn", "qmix")
+METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-gru128", "dcg-reference", *BASELINES, *ANCHORS)
 
 
 @dataclass
@@ -119,7 +128,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
         parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0")
     # Evaluations fall between polls: DCG collects episodes_per_poll episodes per poll, the anchor
     # frames_per_batch frames per batch.
-    k = navigation_dcg_config(tasks[0].config).episodes_per_poll
+    k = navigation_trainer_config(tasks[0].config).episodes_per_poll
     if any(m not in ANCHORS for m in methods) and cfg.eval_every % k:
         parser.error(f"--eval-every {cfg.eval_every}; expected a multiple of DCG's episodes per poll ({k})")
     if any(m in ANCHORS for m in methods):
@@ -145,25 +154,26 @@ def make_study_task(cfg: Config, name: str):
     return task
 
 
-def dcg_config(cfg: Config, method: str, task) -> DCGConfig:
-    """The DCGConfig of a DCG-family method on ``task``."""
-    chosen = navigation_dcg_config(task.config, hidden_size=cfg.hidden_size)
+def method_setup(cfg: Config, method: str, task) -> tuple[Algorithm, TrainerConfig]:
+    """The algorithm and trainer settings of a method trained by c3f's trainer on ``task``."""
+    trainer = navigation_trainer_config(task.config)
+    if method in BASELINES:
+        return make_algorithm(
+            method, hidden_size=cfg.hidden_size, **navigation_q_learning_settings()
+        ), trainer
+    chosen = navigation_dcg_config(hidden_size=cfg.hidden_size)
     if method == "dcg":
-        return chosen
+        return DCG(chosen), trainer
     if method == "dcg-no-shaping":
-        return dataclasses.replace(chosen, potential_shaping=0.0)
+        return DCG(chosen), dataclasses.replace(trainer, potential_shaping=0.0)
     if method == "vdn-graph":
-        return dataclasses.replace(chosen, graph="empty")
+        return DCG(dataclasses.replace(chosen, graph="empty")), trainer
     if method == "dcg-gru128":
-        return dataclasses.replace(chosen, hidden_size=128)
+        return DCG(dataclasses.replace(chosen, hidden_size=128)), trainer
     if method == "dcg-reference":  # the recipe's settings before this study (eq. (6) offset removed)
-        return DCGConfig(
-            hidden_size=cfg.hidden_size,
-            reward_scale=chosen.reward_scale,
-            reward_loc=chosen.reward_loc,
-            eps_anneal_steps=10_000,
-        )
-    raise ValueError(f"method={method!r}; expected a DCG method of {METHODS}")
+        reference = TrainerConfig(reward_scale=trainer.reward_scale, reward_loc=trainer.reward_loc)
+        return DCG(DCGConfig(hidden_size=cfg.hidden_size, eps_anneal_steps=10_000)), reference
+    raise ValueError(f"method={method!r}; expected a method of {METHODS} other than the anchors")
 
 
 def anchor_config(task, mixer: str = "vdn") -> VDNAnchorConfig:
@@ -177,28 +187,31 @@ def _atomic_json(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def run_dcg(cfg: Config, task_name: str, method: str, seed: int) -> dict:
-    """One DCG run, trained in chunks of ``eval_every`` episodes (each resumes from the run's checkpoint:
+def run_trainer(cfg: Config, task_name: str, method: str, seed: int) -> dict:
+    """One run of c3f's trainer, trained in chunks of ``eval_every`` episodes (each resumes from the run's checkpoint:
     the same parameters as one uninterrupted run), the greedy policy evaluated after every chunk."""
     torch.set_num_threads(cfg.threads)
     task = make_study_task(cfg, task_name)
-    dcg = DCGMethod(dcg_config(cfg, method, task))
+    algorithm, trainer_config = method_setup(cfg, method, task)
     workdir = Path(cfg.outdir) / "runs" / task_name / method / f"seed{seed}"
     workdir.mkdir(parents=True, exist_ok=True)
     curve_path = workdir / "curve.json"
     curve = json.loads(curve_path.read_text()) if curve_path.exists() else {"episodes": [], "returns": []}
     if not curve["episodes"]:
         torch.manual_seed(seed)  # the trainer's init: its components are built right after this
-        params = dcg.build(task.make_env()).loss.value_network_params.data
+        params = algorithm.build(task.make_env()).get_params()
         curve["episodes"].append(0)
-        curve["returns"].append(greedy_returns(dcg, params, task, worlds=cfg.eval_worlds, seed=cfg.eval_seed))
+        curve["returns"].append(
+            greedy_returns(algorithm, params, task, worlds=cfg.eval_worlds, seed=cfg.eval_seed)
+        )
         curve["train"], curve["time_s"] = [], 0.0
         _atomic_json(curve, curve_path)
     for stop in range(curve["episodes"][-1] + cfg.eval_every, cfg.episodes + 1, cfg.eval_every):
         tic = time.perf_counter()
         trainer = SubTaskTrainer(
             task,
-            dcg,
+            algorithm,
+            trainer_config,
             episodes=stop,
             seed=seed,
             checkpoint_path=workdir / "checkpoint.pt",
@@ -207,7 +220,7 @@ def run_dcg(cfg: Config, task_name: str, method: str, seed: int) -> dict:
         result = trainer.run()
         curve["episodes"].append(stop)
         curve["returns"].append(
-            greedy_returns(dcg, result.params, task, worlds=cfg.eval_worlds, seed=cfg.eval_seed)
+            greedy_returns(algorithm, result.params, task, worlds=cfg.eval_worlds, seed=cfg.eval_seed)
         )
         curve["train"] = result.episode_metrics
         curve["time_s"] += time.perf_counter() - tic
@@ -261,7 +274,7 @@ def run_anchor(cfg: Config, task_name: str, method: str, seed: int) -> dict:
 def run_one(cfg: Config, task_name: str, method: str, seed: int) -> dict:
     if method in ANCHORS:
         return run_anchor(cfg, task_name, method, seed)
-    return run_dcg(cfg, task_name, method, seed)
+    return run_trainer(cfg, task_name, method, seed)
 
 
 # -- statistics, table and figures ---------------------------------------------------------------
@@ -397,16 +410,16 @@ def plot_trajectories(cfg: Config, task_name: str, seed: int, path: Path) -> Non
     """A greedy rollout of the ``dcg`` policy of ``seed`` after the last episode, on world 0 of the
     evaluation worlds."""
     task = make_study_task(cfg, task_name)
-    dcg = DCGMethod(dcg_config(cfg, "dcg", task))
+    algorithm, _ = method_setup(cfg, "dcg", task)
     state = torch.load(
         Path(cfg.outdir) / "runs" / task_name / "dcg" / f"seed{seed}" / "checkpoint.pt", weights_only=True
     )
-    parts = dcg.build(task.make_env())
-    parts.loss.value_network_params.data.update_(state["params"])
+    parts = algorithm.build(task.make_env())
+    parts.load_params(state["params"], target=False)
     env = parts.acting_env(task.make_env(), task.config.max_steps)
     env.set_seed(cfg.eval_seed)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(task.config.max_steps, parts.actor, break_when_any_done=True)
+        rollout = env.rollout(task.config.max_steps, parts.policy, break_when_any_done=True)
     covered = int(rollout["next", "targets_covered"][-1])
     title = (
         f"DCG (chosen settings), task {task_name}, seed {seed}, after {state['episode']} episodes\n"

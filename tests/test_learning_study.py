@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from c3f.algorithms import DCG
 from c3f.envs import make_task
 from c3f.envs.navigation.policies import reference_returns
 from c3f.evaluation import normalised_score
-from c3f.meta import DCGMethod, SubTaskTrainer, greedy_returns
-from c3f.meta.presets import navigation_dcg_config
+from c3f.meta import SubTaskTrainer, greedy_returns
+from c3f.meta.presets import navigation_dcg_config, navigation_trainer_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -90,16 +91,16 @@ def test_tiny_anchor_run(tmp_path):
     assert not (tmp_path / "study_trajectories.png").exists()  # only drawn for dcg
 
 
-def test_bad_flags_name_the_flag():
+def test_bad_flags_name_the_flag(tmp_path):
     for args, flag in [
-        (["--methods", "dcg,qmix"], "--methods"),
+        (["--methods", "dcg,qtran"], "--methods"),
         (["--episodes", "30", "--eval-every", "20"], "--episodes"),
         (["--episodes", "30", "--eval-every", "15"], "--eval-every"),  # not a multiple of the poll
         (["--methods", "anchor-vdn", "--episodes", "30", "--eval-every", "10"], "--eval-every"),
         (["--tasks", "IX"], "--tasks"),
         (["--seeds", "-1"], "--seeds"),
     ]:
-        result = _run(*args)
+        result = _run(*args, "--outdir", str(tmp_path))  # a valid run must not touch runs/
         assert result.returncode == 2 and flag in result.stderr, (args, result.stderr[-500:])
 
 
@@ -109,9 +110,10 @@ def test_dcg_learns_one_robot_one_target():
     below standing still (the random init drives into a wall) to most of the scripted heuristic's
     score within 200 episodes. Breaking the learning signal, the loss or the trainer fails this."""
     task = make_task("navigation", "1x1")
-    method = DCGMethod(navigation_dcg_config(task.config, hidden_size=32))
-    result = SubTaskTrainer(task, method, episodes=200, seed=0).run()
+    algorithm = DCG(navigation_dcg_config(hidden_size=32))
+    config = navigation_trainer_config(task.config)
+    result = SubTaskTrainer(task, algorithm, config, episodes=200, seed=0).run()
     refs = reference_returns(task, episodes=16, seed=12345)
-    score = normalised_score(np.mean(greedy_returns(method, result.params, task, worlds=16, seed=12345)),
+    score = normalised_score(np.mean(greedy_returns(algorithm, result.params, task, worlds=16, seed=12345)),
                              refs["stop"], refs["scripted"])  # fmt: skip
     assert score >= 0.8, score

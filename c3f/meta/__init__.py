@@ -1,16 +1,16 @@
-"""Meta-learning over DCG parameters: the C3F meta-update (MAML, first-order MAML, Reptile).
+"""Meta-learning over an algorithm's parameters: the C3F meta-update (MAML, first-order MAML, Reptile).
 
 :mod:`c3f.meta.maml` holds pure functions over TensorDict parameters (eqs. 4-5 of the paper, with
-separate outer rates for the utility and payoff modules); the meta-training / meta-testing
-orchestration builds on them. :mod:`c3f.meta.training` runs one DCG training run per sub-task
-(:class:`SubTaskTrainer`, with resumable checkpoints) for a method such as :class:`DCGMethod`.
+an outer rate per module group, e.g. DCG's utility and payoff modules); the meta-training /
+meta-testing orchestration builds on them. :mod:`c3f.meta.training` runs one training run per
+sub-task (:class:`SubTaskTrainer`, with resumable checkpoints) of an algorithm of
+:mod:`c3f.algorithms` under a :class:`TrainerConfig`.
 :mod:`c3f.meta.learner`'s :class:`MetaLearner` runs meta-training, the meta-update and
 meta-testing (and the sequential-transfer baseline) over a task sequence.
 """
 
 from c3f.meta.learner import MetaLearner, MetaResult
 from c3f.meta.maml import (
-    GROUPS,
     MetaMode,
     MetaRates,
     MetaTask,
@@ -21,11 +21,9 @@ from c3f.meta.maml import (
     reptile_update,
 )
 from c3f.meta.training import (
-    Components,
-    DCGConfig,
-    DCGMethod,
     RunResult,
     SubTaskTrainer,
+    TrainerConfig,
     derive_seed,
     episode_collector,
     episode_seed,
@@ -33,12 +31,9 @@ from c3f.meta.training import (
 )
 
 __all__ = [
-    "GROUPS",
-    "Components",
-    "DCGConfig",
-    "DCGMethod",
     "RunResult",
     "SubTaskTrainer",
+    "TrainerConfig",
     "episode_collector",
     "episode_seed",
     "greedy_returns",

@@ -15,11 +15,12 @@
 same budgets; :meth:`MetaLearner.run` runs 1-3 and returns a :class:`MetaResult`.
 
 Examples:
+    >>> from c3f.algorithms import DCG, DCGConfig
     >>> from c3f.envs import task_sequence
-    >>> from c3f.meta import DCGConfig, DCGMethod, MetaRates
-    >>> method = DCGMethod(DCGConfig(hidden_size=8, batch_episodes=2, buffer_episodes=8))
-    >>> learner = MetaLearner(task_sequence("matrix", "climbing"), method, mode="reptile",
-    ...                       rates=MetaRates(alpha=0.1, beta_utility=1.0), meta_train_episodes=3,
+    >>> from c3f.meta import MetaRates, TrainerConfig
+    >>> learner = MetaLearner(task_sequence("matrix", "climbing"), DCG(DCGConfig(hidden_size=8)),
+    ...                       trainer=TrainerConfig(batch_episodes=2, buffer_episodes=8), mode="reptile",
+    ...                       rates=MetaRates(alpha=0.1, beta=1.0), meta_train_episodes=3,
     ...                       meta_test_episodes=2, eval_every=1, eval_episodes=1, seed=0)
     >>> result = learner.run()
     >>> len(result.train_results), result.meta_test["eval_at"]
@@ -43,17 +44,23 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from c3f._checks import is_int, is_real, positive_int
+from c3f.algorithms.common import Algorithm
 from c3f.envs.conventions import env_sizes, episode_limit
-from c3f.meta._checks import is_int, is_real, positive_int
 from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
-from c3f.meta.training import DCGMethod, RunResult, SubTaskTrainer, atomic_save, derive_seed, episode_seed
+from c3f.meta.training import (
+    RunResult,
+    SubTaskTrainer,
+    TrainerConfig,
+    atomic_save,
+    derive_seed,
+    episode_seed,
+)
 
 __all__ = ["MetaLearner", "MetaResult"]
 
 # Phase ids for the derived seeds: distinct streams for every phase and task.
 _META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT, _INIT = range(7)
-# DCGConfig fields that shape the network: the fine-tuning method must agree on them.
-_NETWORK_FIELDS = ("hidden_size", "rank", "last_action", "graph")
 
 
 def _optional_positive(name: str, value: Any) -> int | None:
@@ -122,10 +129,10 @@ class MetaResult:
 
 
 class MetaLearner:
-    """Meta-training, meta-update and meta-testing of a method (DCG) over a task sequence.
+    """Meta-training, meta-update and meta-testing of an algorithm (C3F: DCG) over a task sequence.
 
     **Common initialisation.** Every meta-training run starts from one random ``theta_0`` (built
-    by ``method`` under the seed ``(seed, INIT)``), as MAML's tasks all adapt from one ``theta_m``:
+    by ``algorithm`` under the seed ``(seed, INIT)``), as MAML's tasks all adapt from one ``theta_m``:
     runs from different random inits could not be averaged (their hidden units are arbitrarily
     permuted relative to each other), runs from one init can.
 
@@ -140,8 +147,8 @@ class MetaLearner:
     **MAML batches.** Per meta-update step and sub-task, ``support_batch_episodes +
     query_batch_episodes`` distinct episodes are drawn from that sub-task's replay buffer (torch
     global RNG, seeded from ``(seed, meta-update)``) and split into a support and a query batch
-    (disjoint). The losses are a :class:`~c3f.objectives.DCGLoss` built by ``method.build`` on the
-    first meta-training task's env; each loss bootstraps from the parameters it is evaluated at
+    (disjoint). The losses are the algorithm's (e.g. :class:`~c3f.objectives.DCGLoss`), built by
+    ``algorithm.build`` on the first meta-training task's env; each loss bootstraps from the parameters it is evaluated at
     (``target_params=None``: the sub-tasks' target networks are not kept by the runs).
 
     **multitask (ablation).** Joint training, no meta-update: one network is trained on all
@@ -150,7 +157,7 @@ class MetaLearner:
     ``len(train_tasks) * meta_train_episodes`` episodes; its parameters are the meta policy.
 
     **Meta-testing** fine-tunes ``theta_m`` with a :class:`~c3f.meta.SubTaskTrainer` of
-    ``fine_tune_method`` on the test task in chunks of ``eval_every`` episodes (resuming from the
+    ``fine_tune_algorithm`` on the test task in chunks of ``eval_every`` episodes (resuming from the
     same checkpoint, which gives the same parameters as one uninterrupted run) and evaluates the
     greedy policy (``ExplorationType.DETERMINISTIC``) for ``eval_episodes`` episodes on fresh envs
     with fixed seeds before the first episode, after every chunk and at the end. The sequential
@@ -158,26 +165,28 @@ class MetaLearner:
 
     Args:
         sequence: the task sequence (``train_tasks``, ``test_task``).
-        method: the :class:`~c3f.meta.DCGMethod`.
+        algorithm: the :class:`~c3f.algorithms.Algorithm` (C3F: :class:`~c3f.algorithms.DCG`).
 
     Keyword Args:
+        trainer: the :class:`~c3f.meta.TrainerConfig` of every training run (default ``TrainerConfig()``).
         mode: ``"maml"``, ``"fomaml"``, ``"reptile"`` or ``"multitask"``.
-        rates: the :class:`~c3f.meta.MetaRates`.
+        rates: the :class:`~c3f.meta.MetaRates`; groups it does not name get the algorithm's
+            :meth:`~c3f.algorithms.Algorithm.default_group_rates` (DCG: payoff ``0.8 * beta``).
         meta_train_episodes: episodes per meta-training sub-task (paper: 200).
         meta_test_episodes: fine-tuning episodes on the test task (paper: 150).
         meta_updates: meta-update steps (default 1).
         support_batch_episodes, query_batch_episodes: MAML batch sizes in episodes (default: the
-            method's ``batch_episodes``).
+            trainer's ``batch_episodes``).
         inner_steps: MAML inner steps of eq. (4) (default 1).
         max_grad_norm: MAML's gradient-norm clip of every inner gradient and every task's query
-            gradient (default 10.0, DCG training's ``grad_clip`` default; None: plain, unclipped
+            gradient (default 10.0, the trainer's ``grad_clip`` default; None: plain, unclipped
             MAML, see :func:`~c3f.meta.maml_meta_gradient`).
         eval_every: episodes between greedy evaluations of the meta-test (default 10).
         eval_episodes: greedy episodes per evaluation (default 5).
-        fine_tune_method: the method of the meta-test fine-tuning, for C3F and the baseline alike
-            (default: ``method``); e.g. ``method`` with a lower ``eps_start``, so that fine-tuning
-            does not restart exploration from scratch. It must build the same network
-            (``hidden_size``, ``rank``, ``last_action``, ``graph``).
+        fine_tune_algorithm: the algorithm of the meta-test fine-tuning, for C3F and the baseline
+            alike (default: ``algorithm``); e.g. ``algorithm.replace(eps_start=0.3)``, so that
+            fine-tuning does not restart exploration from scratch. It must build the same
+            parameters (:meth:`~c3f.algorithms.Algorithm.compatible`).
         seed: the run's seed (every phase derives its seed from it).
         workdir: where checkpoints and logs go (None: neither; meta-testing and parallel
             meta-training then go through a temporary directory). A rerun with the same ``workdir``
@@ -202,14 +211,15 @@ class MetaLearner:
     Raises:
         ValueError: an unknown mode, bad rates, an empty task sequence, non-positive episode counts,
             batch sizes or workers, tasks whose observation / action / team sizes differ, or a
-            ``fine_tune_method`` with another network shape.
+            ``fine_tune_algorithm`` with other parameters.
     """
 
     def __init__(
         self,
         sequence: Any,
-        method: DCGMethod,
+        algorithm: Algorithm,
         *,
+        trainer: TrainerConfig | None = None,
         mode: MetaMode | str = "maml",
         rates: MetaRates,
         meta_train_episodes: int,
@@ -221,7 +231,7 @@ class MetaLearner:
         max_grad_norm: float | None = 10.0,
         eval_every: int = 10,
         eval_episodes: int = 5,
-        fine_tune_method: DCGMethod | None = None,
+        fine_tune_algorithm: Algorithm | None = None,
         seed: int = 0,
         workdir: str | os.PathLike | None = None,
         checkpoint_every: int = 10,
@@ -237,24 +247,26 @@ class MetaLearner:
             raise ValueError(f"sequence.train_tasks={train_tasks!r}; expected at least one task")
         if getattr(sequence, "test_task", None) is None:
             raise ValueError("sequence.test_task=None; expected a task")
-        if not (hasattr(method, "build") and hasattr(method, "config")):
-            raise ValueError(f"method={method!r}; expected a DCGMethod")
-        fine_tune_method = method if fine_tune_method is None else fine_tune_method
-        if not (hasattr(fine_tune_method, "build") and hasattr(fine_tune_method, "config")):
-            raise ValueError(f"fine_tune_method={fine_tune_method!r}; expected a DCGMethod or None")
-        for name in _NETWORK_FIELDS:
-            mine, theirs = getattr(fine_tune_method.config, name), getattr(method.config, name)
-            if mine != theirs:
-                raise ValueError(
-                    f"fine_tune_method.config.{name}={mine!r}; expected method.config.{name}={theirs!r} "
-                    "(the fine-tuned network loads the meta policy)"
-                )
+        if not isinstance(algorithm, Algorithm):
+            raise ValueError(f"algorithm={algorithm!r}; expected a c3f.algorithms.Algorithm")
+        trainer = TrainerConfig() if trainer is None else trainer
+        if not isinstance(trainer, TrainerConfig):
+            raise ValueError(f"trainer={trainer!r}; expected a TrainerConfig or None")
+        fine_tune_algorithm = algorithm if fine_tune_algorithm is None else fine_tune_algorithm
+        if not isinstance(fine_tune_algorithm, Algorithm):
+            raise ValueError(f"fine_tune_algorithm={fine_tune_algorithm!r}; expected an Algorithm or None")
+        if not algorithm.compatible(fine_tune_algorithm):
+            raise ValueError(
+                f"fine_tune_algorithm={fine_tune_algorithm!r}; expected one with the parameters of "
+                f"algorithm={algorithm!r} (the same {algorithm.network_fields}): the fine-tuned "
+                "network loads the meta policy"
+            )
         if progress is not None and not isinstance(progress, bool):
             raise ValueError(f"progress={progress!r}; expected None, True or False")
         if not isinstance(wandb, bool):
             raise ValueError(f"wandb={wandb!r}; expected a bool")
-        self.sequence, self.method, self.rates = sequence, method, rates
-        self.fine_tune_method = fine_tune_method
+        self.sequence, self.algorithm, self.trainer, self.rates = sequence, algorithm, trainer, rates
+        self.fine_tune_algorithm = fine_tune_algorithm
         self.train_tasks, self.test_task = train_tasks, sequence.test_task
         self.meta_train_episodes = positive_int("meta_train_episodes", meta_train_episodes)
         self.meta_test_episodes = positive_int("meta_test_episodes", meta_test_episodes)
@@ -348,11 +360,12 @@ class MetaLearner:
             self._log(phase, prefix + key, [m[key] for m in result.episode_metrics])
 
     def _trainer_kwargs(
-        self, task: Any, episodes: int, seed: int, path: Path | None, init=None, method=None
+        self, task: Any, episodes: int, seed: int, path: Path | None, init=None, algorithm=None
     ) -> dict[str, Any]:
         return {
             "task_or_env_factory": task,
-            "method": self.method if method is None else method,
+            "algorithm": self.algorithm if algorithm is None else algorithm,
+            "config": self.trainer,
             "episodes": episodes,
             "seed": seed,
             "checkpoint_path": path,
@@ -372,12 +385,12 @@ class MetaLearner:
         """``theta_0``, the random init every meta-training run starts from (fixed by the seed)."""
         with _seeded(derive_seed(self.seed, _INIT)):
             env = _make_env(self.train_tasks[0])
-            loss = self.method.build(env).loss
+            params = self.algorithm.build(env).get_params()
             env.close()
-        return loss.value_network_params.data.detach().clone()
+        return params
 
     def meta_train(self) -> list[RunResult]:
-        """The sub-task policies: one independent DCG run of ``meta_train_episodes`` per
+        """The sub-task policies: one independent run of ``meta_train_episodes`` per
         meta-training sub-task from :meth:`initial_params` (in ``workers`` processes if more than
         one); for ``multitask`` one joint run on all of them (a one-element list)."""
         init = self.initial_params()
@@ -434,11 +447,11 @@ class MetaLearner:
         task_params = [r.params for r in results]
         theta = _mean_params(task_params)
         with _seeded(derive_seed(self.seed, _META_UPDATE)):
-            loss = self.method.build(_make_env(self.train_tasks[0])).loss
+            loss = self.algorithm.build(_make_env(self.train_tasks[0])).loss
         groups = parameter_group_map(loss, theta)
-        cfg = self.method.config
-        n_support = self.support_batch_episodes or cfg.batch_episodes
-        n_query = self.query_batch_episodes or cfg.batch_episodes
+        rates = self.rates.with_defaults(self.algorithm.default_group_rates(self.rates.beta))
+        n_support = self.support_batch_episodes or self.trainer.batch_episodes
+        n_query = self.query_batch_episodes or self.trainer.batch_episodes
         with (
             _seeded(derive_seed(self.seed, _META_UPDATE, 1)),
             self._bar(f"meta-update ({self.mode.value})", self.meta_updates) as bar,
@@ -450,7 +463,7 @@ class MetaLearner:
                 theta = meta_step(
                     self.mode,
                     theta,
-                    self.rates,
+                    rates,
                     groups,
                     loss=loss,
                     tasks=tasks,
@@ -492,13 +505,13 @@ class MetaLearner:
         with _seeded(derive_seed(self.seed, _EVAL)):
             env = _make_env(task)
             limit = episode_limit(env, task)
-            parts = self.method.build(env)
-            parts.loss.value_network_params.data.update_(params.detach())
+            parts = self.algorithm.build(env)
+            parts.load_params(params, target=False)
             env = parts.acting_env(env, limit)
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 for env_seed in seeds:
                     env.set_seed(env_seed, static_seed=True)
-                    rollout = env.rollout(limit, parts.actor, break_when_any_done=True)
+                    rollout = env.rollout(limit, parts.policy, break_when_any_done=True)
                     returns.append(float(rollout["next", "reward"].sum()))
             env.close()
         return returns
@@ -525,7 +538,9 @@ class MetaLearner:
             for stop in stops:
                 if stop in evals["eval_at"]:
                     continue
-                kwargs = self._trainer_kwargs(self.test_task, stop, seed, path, init, self.fine_tune_method)
+                kwargs = self._trainer_kwargs(
+                    self.test_task, stop, seed, path, init, self.fine_tune_algorithm
+                )
                 result = SubTaskTrainer(**kwargs, on_episode=_progress_callback(bar)).run()
                 self._record_eval(evals, stop, result.params, evals_path)
                 bar.set_postfix_str(
@@ -533,7 +548,7 @@ class MetaLearner:
                 )
             if result is None:  # every stop was evaluated before: load the finished run
                 kwargs = self._trainer_kwargs(
-                    self.test_task, stops[-1], seed, path, init, self.fine_tune_method
+                    self.test_task, stops[-1], seed, path, init, self.fine_tune_algorithm
                 )
                 result = SubTaskTrainer(**kwargs).run()
         eval_at, eval_returns = list(evals["eval_at"]), [list(r) for r in evals["eval_returns_all"]]
@@ -571,11 +586,11 @@ class MetaLearner:
 
     # -- baseline and the whole protocol ----------------------------------------------------------
     def sequential_transfer(self) -> dict[str, Any]:
-        """The baseline: the method trained on the meta-training tasks in turn (each run's final
+        """The baseline: the algorithm trained on the meta-training tasks in turn (each run's final
         parameters initialise the next), then fine-tuned on the test task like :meth:`meta_test`.
 
         The first run starts from its own random init (seeded by ``(seed, TRANSFER, 0)``), as a
-        plain DCG run does; the fine-tuning uses the same seed and ``fine_tune_method`` as C3F's.
+        plain DCG run does; the fine-tuning uses the same seed and ``fine_tune_algorithm`` as C3F's.
 
         Returns:
             ``{"train_results": [RunResult, ...], "test": <meta_test-like dict>}``.

@@ -1,19 +1,20 @@
 """The C3F meta-update (paper Section III-C, eqs. 4-5) on TensorDict parameters.
 
-Pure functions over parameters shaped like :attr:`DCGLoss.value_network_params
-<c3f.objectives.DCGLoss>`; no env, collector or optimizer. The orchestration (meta-training runs,
-replay buffers, checkpoints) decides which batches and parameters to pass and when to commit the
-returned parameters, e.g. with ``loss.value_network_params.data.update_(new_params)``.
+Pure functions over the parameters of any c3f loss (``loss.value_network_params`` of
+:class:`~c3f.objectives.DCGLoss`, :class:`~c3f.objectives.ValueDecompositionLoss`, ...); no env,
+collector or optimizer. The orchestration (meta-training runs, replay buffers, checkpoints) decides
+which batches and parameters to pass and when to commit the returned parameters, e.g. with
+``components.load_params(new_params)``.
 
 * :func:`maml_meta_gradient`: eq. (4) ``theta'_i = theta_m - alpha * grad L_support_i(theta_m)`` and
   the gradient of eq. (5)'s outer loss ``sum_i L_query_i(theta'_i)``, second order (through the inner
   step) or first order.
-* :func:`meta_update`: eq. (5)'s step with one rate per module, ``theta_m <- theta_m - beta_g * g``
-  (``beta_u`` for the utility module, ``beta_p`` for the payoff module, see :class:`MetaRates`).
+* :func:`meta_update`: eq. (5)'s step with one rate per module group, ``theta_m <- theta_m - beta_g * g``
+  (for DCG ``beta_u`` for the utility module, ``beta_p`` for the payoff module, see :class:`MetaRates`).
 * :func:`reptile_update`: ``theta_m <- theta_m + beta_g * mean_i(theta_i - theta_m)`` per module.
 * :class:`MetaMode` and :func:`meta_step`: ``"maml"``, ``"fomaml"``, ``"reptile"``, ``"multitask"``.
-* :func:`parameter_group_map`: the module group of each parameter, from
-  :meth:`DCGValueNetwork.parameter_groups <c3f.modules.DCGValueNetwork.parameter_groups>`.
+* :func:`parameter_group_map`: the module group of each parameter, from the loss's
+  ``parameter_groups()`` (e.g. DCG's ``encoder`` / ``utility`` / ``payoff``, QMIX's ``mixer``).
 """
 
 from __future__ import annotations
@@ -21,19 +22,16 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field
 from enum import Enum
-from typing import ClassVar, NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from c3f.meta._checks import is_real
-from c3f.modules.network import DCGValueNetwork
-from c3f.objectives.dcg import DCGLoss
+from c3f._checks import is_real
 
 __all__ = [
-    "GROUPS",
     "MetaMode",
     "MetaRates",
     "MetaTask",
@@ -43,9 +41,6 @@ __all__ = [
     "parameter_group_map",
     "reptile_update",
 ]
-
-#: The module groups of :meth:`DCGValueNetwork.parameter_groups`, each with its own outer rate.
-GROUPS = ("encoder", "utility", "payoff", "state_value")
 
 ParamKey = tuple[str, ...]
 
@@ -63,77 +58,66 @@ def _check_rate(name: str, value: object) -> float:
 
 @dataclass(frozen=True)
 class MetaRates:
-    """The step sizes of eqs. (4)-(5): ``alpha`` inside each task, one ``beta`` per module outside.
+    """The step sizes of eqs. (4)-(5): ``alpha`` inside each task, one ``beta`` per module group outside.
 
-    The paper gives the utility module ``beta_u`` and the payoff module ``beta_p``, "a little
-    smaller than" ``beta_u`` for stability: payoff gradients of sub-tasks of one task sequence point
-    the same way (the collective knowledge), so their sum in eq. (5) is larger than the utilities',
-    whose task-specific directions partly cancel. The paper gives no values; the default
-    ``beta_payoff`` is ``PAYOFF_RATIO * beta_utility`` with ``PAYOFF_RATIO = 0.8``.
+    Every parameter group (the loss's ``parameter_groups()``: DCG's ``encoder``, ``utility``,
+    ``payoff``, ``state_value``; the value-decomposition agents' ``encoder``, ``utility`` and QMIX's
+    ``mixer``) gets ``beta`` unless ``groups`` names its own rate. An algorithm may give groups
+    default rates of its own (:meth:`~c3f.algorithms.Algorithm.default_group_rates`), which
+    :meth:`with_defaults` fills in where ``groups`` is silent: DCG's payoff head gets
+    ``0.8 * beta``, since the paper gives the payoff module ``beta_p`` "a little smaller than" the
+    utility module's ``beta_u`` for stability (payoff gradients of sub-tasks of one task sequence
+    point the same way -- the collective knowledge -- so their sum in eq. (5) is larger than the
+    utilities', whose task-specific directions partly cancel; the paper gives no values).
 
-    The paper names only the utility and payoff modules. The shared GRU history encoder gets
-    ``beta_utility`` by default: it turns each robot's own observations into that robot's history
-    ``h_t^i``, i.e. it is part of the per-robot (individual-level) pipeline that ends in the
-    utilities -- in the DCG reference code it is the per-agent RNN whose output the utility head
-    reads -- and its gradients vary with the robot types of a sub-task like the utility head's.
-    The DCG-S state value head ``V(s)`` also defaults to ``beta_utility`` (it is a per-task bias,
-    not pairwise collective knowledge).
+    ``beta`` is ``beta_u`` for DCG, and the shared GRU history encoder gets it too: it turns each
+    robot's own observations into that robot's history ``h_t^i``, i.e. it is part of the per-robot
+    (individual-level) pipeline that ends in the utilities -- in the DCG reference code it is the
+    per-agent RNN whose output the utility head reads. The DCG-S state value head ``V(s)`` gets it
+    as well (a per-task bias, not pairwise collective knowledge).
 
     For :func:`reptile_update` the betas are interpolation factors (1 = jump to the tasks' mean);
     for :func:`meta_update` they are gradient step sizes. ``alpha`` is used only by MAML.
 
-    Defaults are resolved at construction (``beta_payoff=None`` becomes ``0.8 * beta_utility``),
-    so :func:`dataclasses.replace` copies resolved values: pass ``beta_payoff`` again if
-    ``beta_utility`` changes.
-
     Args:
         alpha: inner (per-task) step size of eq. (4).
-        beta_utility: ``beta_u``, the outer rate of the utility head.
-        beta_payoff: ``beta_p``, the outer rate of the payoff head (default ``0.8 * beta_utility``).
-        beta_encoder: outer rate of the shared GRU encoder (default ``beta_utility``).
-        beta_state_value: outer rate of the DCG-S state value head (default ``beta_utility``).
+        beta: the outer rate of every group not in ``groups`` (DCG: ``beta_u``).
+        groups: ``{group: rate}`` for groups with their own outer rate (DCG: ``{"payoff": beta_p}``).
 
     Raises:
         ValueError: a rate is negative, not finite or not a real number (the message names it).
 
     Examples:
-        >>> rates = MetaRates(alpha=0.1, beta_utility=0.01)
-        >>> rates.beta_payoff, rates.beta_encoder, rates.for_group("payoff")
-        (0.008, 0.01, 0.008)
-        >>> MetaRates(alpha=0.1, beta_utility=-1.0)
+        >>> rates = MetaRates(alpha=0.1, beta=0.01, groups={"payoff": 0.008})
+        >>> rates.for_group("payoff"), rates.for_group("encoder")
+        (0.008, 0.01)
+        >>> MetaRates(alpha=0.1, beta=0.01).with_defaults({"payoff": 0.005, "mixer": 0.02}).for_group("payoff")
+        0.005
+        >>> MetaRates(alpha=0.1, beta=-1.0)
         Traceback (most recent call last):
         ...
-        ValueError: MetaRates.beta_utility=-1.0; expected a finite rate >= 0
+        ValueError: MetaRates.beta=-1.0; expected a finite rate >= 0
     """
 
-    PAYOFF_RATIO: ClassVar[float] = 0.8
-
     alpha: float
-    beta_utility: float
-    beta_payoff: float | None = None
-    beta_encoder: float | None = None
-    beta_state_value: float | None = None
+    beta: float
+    groups: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if value is not None:
-                object.__setattr__(self, f.name, _check_rate(f"MetaRates.{f.name}", value))
-        # Checked above, so the derived defaults are finite and >= 0 too.
-        derived = {
-            "beta_payoff": self.PAYOFF_RATIO * self.beta_utility,
-            "beta_encoder": self.beta_utility,
-            "beta_state_value": self.beta_utility,
-        }
-        for name, value in derived.items():
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, value)
+        object.__setattr__(self, "alpha", _check_rate("MetaRates.alpha", self.alpha))
+        object.__setattr__(self, "beta", _check_rate("MetaRates.beta", self.beta))
+        if not isinstance(self.groups, Mapping) or not all(isinstance(g, str) for g in self.groups):
+            raise ValueError(f"MetaRates.groups={self.groups!r}; expected a mapping group name -> rate")
+        checked = {g: _check_rate(f"MetaRates.groups[{g!r}]", r) for g, r in self.groups.items()}
+        object.__setattr__(self, "groups", checked)
 
     def for_group(self, group: str) -> float:
-        """The outer rate of a module group (one of :data:`GROUPS`)."""
-        if group not in GROUPS:
-            raise ValueError(f"group={group!r}; expected one of {GROUPS}")
-        return getattr(self, f"beta_{group}")
+        """The outer rate of a module group."""
+        return self.groups.get(group, self.beta)
+
+    def with_defaults(self, defaults: Mapping[str, float]) -> MetaRates:
+        """These rates with ``defaults`` (e.g. an algorithm's) for the groups ``groups`` does not name."""
+        return MetaRates(self.alpha, self.beta, {**defaults, **self.groups})
 
 
 class MetaMode(str, Enum):
@@ -207,17 +191,18 @@ def _from_leaves(keys: Sequence[ParamKey], tensors: Sequence[torch.Tensor]) -> T
     return TensorDict(dict(zip(keys, tensors, strict=True)), batch_size=[])
 
 
-def parameter_group_map(
-    source: DCGLoss | DCGValueNetwork, params: TensorDictBase | None = None
-) -> dict[ParamKey, str]:
-    """The module group (``"encoder"``, ``"utility"``, ``"payoff"``, ``"state_value"``) of every parameter.
+def parameter_group_map(source: Any, params: TensorDictBase | None = None) -> dict[ParamKey, str]:
+    """The module group of every parameter (e.g. ``"encoder"``, ``"utility"``, ``"payoff"``).
 
-    :meth:`DCGValueNetwork.parameter_groups` names parameters as ``named_parameters()`` does
-    (``"module.1.module.net.0.weight"``); TensorDict parameters are keyed by tuples
-    (``("module", "1", "module", "net", "0", "weight")``). This maps the latter to the groups.
+    ``source.parameter_groups()`` names the parameters of each group: a c3f loss names them by
+    the tuple keys of its ``value_network_params``; a network (e.g.
+    :class:`~c3f.modules.DCGValueNetwork`) by ``named_parameters()`` strings
+    (``"module.1.module.net.0.weight"``), mapped here to the tuple keys of TensorDict parameters
+    (``("module", "1", "module", "net", "0", "weight")``).
 
     Args:
-        source: a :class:`~c3f.objectives.DCGLoss` (its ``value_network``) or the network itself.
+        source: a c3f loss (e.g. :class:`~c3f.objectives.DCGLoss`) or a network with
+            ``parameter_groups()``.
         params: the parameters to map; default the loss's ``value_network_params`` or, for a
             network, its ``named_parameters()``.
 
@@ -225,38 +210,39 @@ def parameter_group_map(
         ``{key: group}`` with one entry per leaf of ``params``.
 
     Raises:
-        ValueError: a leaf of ``params`` is in no group, or a grouped parameter is missing.
+        ValueError: ``source`` has no ``parameter_groups()``, a leaf of ``params`` is in no group,
+            or a grouped parameter is missing.
 
     Examples:
-        >>> from c3f.modules import CoordinationGraph
+        >>> from c3f.modules import CoordinationGraph, DCGValueNetwork
+        >>> from c3f.objectives import DCGLoss
         >>> loss = DCGLoss(DCGValueNetwork(2, 3, CoordinationGraph.full(2), hidden_size=4), delay_value=False)
         >>> groups = parameter_group_map(loss)
         >>> groups["module", "2", "module", "net", "0", "weight"], sorted(set(groups.values()))
         ('payoff', ['encoder', 'payoff', 'utility'])
     """
-    if isinstance(source, DCGLoss):
-        network = source.value_network
-        keys = _keys(source.value_network_params if params is None else params)
-    elif isinstance(source, DCGValueNetwork):
-        network = source
-        keys = (
-            [tuple(n.split(".")) for n, _ in network.named_parameters()] if params is None else _keys(params)
+    if not callable(getattr(source, "parameter_groups", None)):
+        raise ValueError(
+            f"source is a {type(source).__name__}; expected a c3f loss or network with parameter_groups()"
         )
-    else:
-        raise ValueError(f"source is a {type(source).__name__}; expected a DCGLoss or a DCGValueNetwork")
-    by_name = {
-        tuple(name.split(".")): group for group, names in network.parameter_groups().items() for name in names
+    by_key = {
+        (name if isinstance(name, tuple) else tuple(name.split("."))): group
+        for group, names in source.parameter_groups().items()
+        for name in names
     }
-    unknown = [g for g in set(by_name.values()) if g not in GROUPS]
-    if unknown:
-        raise ValueError(f"parameter_groups() has groups {sorted(unknown)}; expected some of {GROUPS}")
-    unmapped = [".".join(k) for k in keys if k not in by_name]
-    missing = sorted(".".join(k) for k in set(by_name) - set(keys))
+    if params is not None:
+        keys = _keys(params)
+    elif hasattr(source, "value_network_params"):
+        keys = _keys(source.value_network_params)
+    else:
+        keys = [tuple(n.split(".")) for n, _ in source.named_parameters()]
+    unmapped = [".".join(k) for k in keys if k not in by_key]
+    missing = sorted(".".join(k) for k in set(by_key) - set(keys))
     if unmapped or missing:
         raise ValueError(
-            f"params do not match the network's parameter groups: in no group {unmapped}, missing {missing}"
+            f"params do not match the parameter groups: in no group {unmapped}, missing {missing}"
         )
-    return {k: by_name[k] for k in keys}
+    return {k: by_key[k] for k in keys}
 
 
 def _check_groups(params: TensorDictBase, groups: Mapping[ParamKey, str], what: str) -> list[ParamKey]:
@@ -279,7 +265,7 @@ def _as_task(task: MetaTask | tuple) -> MetaTask:
 
 
 def maml_meta_gradient(
-    loss: DCGLoss,
+    loss: Any,
     meta_params: TensorDictBase,
     tasks: Sequence[MetaTask | tuple[TensorDictBase, TensorDictBase]],
     alpha: float,
@@ -305,7 +291,7 @@ def maml_meta_gradient(
     modified and needs no ``requires_grad``; the gradient is taken on detached copies.
 
     Args:
-        loss: the DCG loss whose ``value_network`` the parameters belong to.
+        loss: a c3f loss (``functional_loss(batch, params, target_params)``) whose parameters these are.
         meta_params: ``theta_m``, shaped like ``loss.value_network_params``.
         tasks: one :class:`MetaTask` (or ``(support, query)`` tuple) per sub-task ``T_i``.
         alpha: the inner step size of eq. (4).
@@ -327,7 +313,8 @@ def maml_meta_gradient(
             ``inner_steps < 1``.
 
     Examples:
-        >>> from c3f.modules import CoordinationGraph
+        >>> from c3f.modules import CoordinationGraph, DCGValueNetwork
+        >>> from c3f.objectives import DCGLoss
         >>> loss = DCGLoss(DCGValueNetwork(3, 2, CoordinationGraph.full(2), hidden_size=4), delay_value=False)
         >>> def batch(b=2, t=3):
         ...     agents = lambda: TensorDict({"observation": torch.randn(b, t, 2, 3)}, [b, t, 2])
@@ -339,7 +326,7 @@ def maml_meta_gradient(
         ...     return td
         >>> tasks = [MetaTask(batch(), batch()), MetaTask(batch(), batch())]
         >>> grads = maml_meta_gradient(loss, loss.value_network_params, tasks, alpha=0.1)
-        >>> rates = MetaRates(alpha=0.1, beta_utility=0.01)
+        >>> rates = MetaRates(alpha=0.1, beta=0.01)
         >>> new = meta_update(loss.value_network_params, grads, rates, parameter_group_map(loss))
         >>> _ = loss.value_network_params.data.update_(new)  # commit the meta-update
         >>> key = ("module", "1", "module", "net", "0", "bias")  # a utility-head parameter
@@ -406,7 +393,7 @@ def meta_update(
     Examples:
         >>> theta = TensorDict({("module", "1", "w"): torch.ones(2), ("module", "2", "w"): torch.ones(2)}, [])
         >>> groups = {("module", "1", "w"): "utility", ("module", "2", "w"): "payoff"}
-        >>> new = meta_update(theta, theta.clone(), MetaRates(0.1, 0.5, beta_payoff=0.25), groups)
+        >>> new = meta_update(theta, theta.clone(), MetaRates(0.1, 0.5, {"payoff": 0.25}), groups)
         >>> new["module", "1", "w"], new["module", "2", "w"]
         (tensor([0.5000, 0.5000]), tensor([0.7500, 0.7500]))
     """
@@ -472,7 +459,7 @@ def meta_step(
     rates: MetaRates,
     groups: Mapping[ParamKey, str],
     *,
-    loss: DCGLoss | None = None,
+    loss: Any = None,
     tasks: Sequence[MetaTask | tuple[TensorDictBase, TensorDictBase]] | None = None,
     task_params: Sequence[TensorDictBase] | None = None,
     inner_steps: int = 1,

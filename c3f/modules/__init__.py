@@ -1,20 +1,28 @@
-"""DCG building blocks: coordination graphs, max-plus, and the TensorDict modules of the network and actor."""
+"""Building blocks: coordination graphs, max-plus, the DCG network, the GRU agents and mixers of the
+value-decomposition baselines, and the actors."""
 
-from c3f.modules.actors import DCGActor, MaxPlusActionSelector
+from c3f.modules.actors import DCGActor, EpsilonGreedyActor, GreedyActionSelector, MaxPlusActionSelector
+from c3f.modules.agents import GRUAgentNetwork
 from c3f.modules.encoder import MultiAgentGRUEncoder
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency, edge_mask_from_positions
 from c3f.modules.heads import PayoffHead, StateValueHead, UtilityHead
 from c3f.modules.maxplus import brute_force_argmax, joint_q, max_plus
+from c3f.modules.mixers import QMixer, SumMixer
 from c3f.modules.network import DCGValueNetwork
 
 __all__ = [
     "CoordinationGraph",
     "DCGActor",
     "DCGValueNetwork",
+    "EpsilonGreedyActor",
+    "GRUAgentNetwork",
+    "GreedyActionSelector",
     "MaxPlusActionSelector",
     "MultiAgentGRUEncoder",
     "PayoffHead",
+    "QMixer",
     "StateValueHead",
+    "SumMixer",
     "UtilityHead",
     "brute_force_argmax",
     "edge_mask_from_adjacency",

@@ -1,4 +1,5 @@
-"""The DCG actor: value network -> max-plus joint action (-> per-agent epsilon-greedy exploration)."""
+"""Value-based actors: value network -> greedy joint action (max-plus for DCG, per-agent argmax
+for the value-decomposition agents) -> per-agent epsilon-greedy exploration."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
 from c3f.modules.maxplus import max_plus
 from c3f.modules.network import DCGValueNetwork
 
-__all__ = ["DCGActor", "MaxPlusActionSelector"]
+__all__ = ["DCGActor", "EpsilonGreedyActor", "GreedyActionSelector", "MaxPlusActionSelector"]
 
 
 class MaxPlusActionSelector(TensorDictModuleBase):
@@ -86,24 +87,145 @@ class _OneHot(nn.Module):
         return nn.functional.one_hot(action, self.n).float()
 
 
-class DCGActor(TensorDictSequential):
+class GreedyActionSelector(TensorDictModuleBase):
+    """Writes every agent's greedy action: the argmax of its own Q-values over its available actions.
+
+    Keyword Args:
+        action_value_key, action_key: keys (defaults for the ``"agents"`` group).
+        action_mask_key: available actions ``[*B, N, A]``, or None.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> sel = GreedyActionSelector(action_mask_key=("agents", "action_mask"))
+        >>> q = torch.tensor([[1.0, 3.0, 2.0], [1.0, 3.0, 2.0]])
+        >>> mask = torch.tensor([[True, True, True], [True, False, True]])
+        >>> td = TensorDict({"agents": TensorDict({"action_value": q, "action_mask": mask}, [2])}, [])
+        >>> sel(td)["agents", "action"].tolist()
+        [1, 2]
+    """
+
+    def __init__(
+        self,
+        *,
+        action_value_key: NestedKey = ("agents", "action_value"),
+        action_key: NestedKey = ("agents", "action"),
+        action_mask_key: NestedKey | None = ("agents", "action_mask"),
+    ) -> None:
+        super().__init__()
+        self.action_value_key, self.action_key, self.action_mask_key = (
+            action_value_key,
+            action_key,
+            action_mask_key,
+        )
+        self.in_keys = [action_value_key] + ([action_mask_key] if action_mask_key else [])
+        self.out_keys = [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = tensordict.get(self.action_value_key)
+        if self.action_mask_key:
+            q = q.masked_fill(~tensordict.get(self.action_mask_key), float("-inf"))
+        tensordict.set(self.action_key, q.argmax(-1))
+        return tensordict
+
+
+class EpsilonGreedyActor(TensorDictSequential):
+    """A value-based multi-agent policy: value network, greedy selector and, with ``action_spec``,
+    epsilon-greedy exploration per agent over its available actions (torchrl's
+    :class:`~torchrl.modules.EGreedyModule`, active under the collectors' default exploration type
+    and off under ``ExplorationType.DETERMINISTIC``).
+
+    The value network's first module is its :class:`~c3f.modules.MultiAgentGRUEncoder`. Append
+    ``InitTracker()`` and the encoder's primer (the zero recurrent state at reset) to the env, e.g.
+    with :meth:`env_transforms`. With an encoder that reads the previous action, the actor records
+    the action taken into ``("next", group, "prev_action")``.
+
+    Args:
+        value_network: the network (a ``TensorDictSequential`` whose ``module[0]`` is the encoder).
+        selector: the module writing the greedy ``action_key`` from the network's output.
+        n_actions: A.
+
+    Keyword Args:
+        action_key: the joint action key.
+        action_spec: the env's action spec, for exploration (None: greedy only).
+        eps_init, eps_end, annealing_num_steps: the linear epsilon schedule (reference: 1.0 -> 0.05
+            over 50k steps); call :meth:`step` with the number of new frames.
+        action_mask_key: None if the env has no action mask.
+    """
+
+    def __init__(
+        self,
+        value_network: TensorDictSequential,
+        selector: TensorDictModuleBase,
+        n_actions: int,
+        *,
+        action_key: NestedKey = ("agents", "action"),
+        action_spec: TensorSpec | None = None,
+        eps_init: float = 1.0,
+        eps_end: float = 0.05,
+        annealing_num_steps: int = 50_000,
+        action_mask_key: NestedKey | None = ("agents", "action_mask"),
+    ) -> None:
+        modules: list[TensorDictModuleBase] = [value_network, selector]
+        if action_spec is not None:
+            modules.append(
+                EGreedyModule(
+                    action_spec,
+                    eps_init=eps_init,
+                    eps_end=eps_end,
+                    annealing_num_steps=annealing_num_steps,
+                    action_key=action_key,
+                    action_mask_key=action_mask_key,
+                )
+            )
+        encoder = value_network.module[0]
+        if encoder.last_action_key is not None:
+            modules.append(
+                TensorDictModule(
+                    _OneHot(n_actions),
+                    in_keys=[action_key],
+                    out_keys=[("next", *encoder.last_action_key)],
+                )
+            )
+        super().__init__(*modules)
+        self.explores = action_spec is not None
+
+    @property
+    def value_network(self) -> TensorDictSequential:
+        return self.module[0]
+
+    @property
+    def egreedy(self) -> EGreedyModule | None:
+        return self.module[2] if self.explores else None
+
+    def step(self, frames: int = 1) -> None:
+        """Anneals epsilon by ``frames`` env steps (no-op without exploration)."""
+        if self.egreedy is not None:
+            self.egreedy.step(frames)
+
+    def make_primer(self, n_agents: int):
+        """The zero recurrent state at reset (see :meth:`MultiAgentGRUEncoder.make_primer`)."""
+        return self.value_network.module[0].make_primer(n_agents)
+
+    def env_transforms(self, n_agents: int):
+        """``Compose(InitTracker(), primer)``: what an env needs to run this actor."""
+        from torchrl.envs import Compose, InitTracker
+
+        return Compose(InitTracker(), self.make_primer(n_agents))
+
+
+class DCGActor(EpsilonGreedyActor):
     """A DCG policy: value network, max-plus joint action and, with ``action_spec``, epsilon-greedy
-    exploration per agent over its available actions (torchrl's :class:`~torchrl.modules.EGreedyModule`,
-    active under the collectors' default exploration type and off under
-    ``ExplorationType.DETERMINISTIC``).
+    exploration per agent over its available actions (see :class:`EpsilonGreedyActor`).
 
     Reads ``(group, "observation")``, ``(group, "action_mask")``, the recurrent state and ``is_init``;
-    writes ``(group, "action")``. Append ``InitTracker()`` and ``actor.make_primer(n_agents)`` (the
-    zero recurrent state at reset) to the env, e.g. with :meth:`env_transforms`. With an encoder that
-    reads the previous action, the actor records the action taken into ``("next", group, "prev_action")``.
+    writes ``(group, "action")``.
 
     Args:
         value_network: the :class:`~c3f.modules.DCGValueNetwork`.
 
     Keyword Args:
         action_spec: the env's action spec, for exploration (None: greedy only).
-        eps_init, eps_end, annealing_num_steps: the linear epsilon schedule (reference: 1.0 -> 0.05
-            over 50k steps); call :meth:`step` with the number of new frames.
+        eps_init, eps_end, annealing_num_steps: the linear epsilon schedule.
         action_mask_key: None if the env has no action mask.
         adjacency_key: per-step adjacency ``[*B, N, N]`` for a dynamic graph (None: static graph).
         iterations, anytime, compile: max-plus settings.
@@ -137,62 +259,25 @@ class DCGActor(TensorDictSequential):
         action_key = (group, "action")
         if action_mask_key == ("agents", "action_mask"):
             action_mask_key = (group, "action_mask")
-        modules: list[TensorDictModuleBase] = [
+        selector = MaxPlusActionSelector(
+            value_network.graph,
+            utilities_key=value_network.utilities_key,
+            payoffs_key=value_network.payoffs_key,
+            action_key=action_key,
+            action_mask_key=action_mask_key,
+            adjacency_key=adjacency_key,
+            iterations=iterations,
+            anytime=anytime,
+            compile=compile,
+        )
+        super().__init__(
             value_network,
-            MaxPlusActionSelector(
-                value_network.graph,
-                utilities_key=value_network.utilities_key,
-                payoffs_key=value_network.payoffs_key,
-                action_key=action_key,
-                action_mask_key=action_mask_key,
-                adjacency_key=adjacency_key,
-                iterations=iterations,
-                anytime=anytime,
-                compile=compile,
-            ),
-        ]
-        if action_spec is not None:
-            modules.append(
-                EGreedyModule(
-                    action_spec,
-                    eps_init=eps_init,
-                    eps_end=eps_end,
-                    annealing_num_steps=annealing_num_steps,
-                    action_key=action_key,
-                    action_mask_key=action_mask_key,
-                )
-            )
-        encoder = value_network.encoder
-        if encoder.last_action_key is not None:
-            modules.append(
-                TensorDictModule(
-                    _OneHot(value_network.n_actions),
-                    in_keys=[action_key],
-                    out_keys=[("next", *encoder.last_action_key)],
-                )
-            )
-        super().__init__(*modules)
-        self.explores = action_spec is not None
-
-    @property
-    def value_network(self) -> DCGValueNetwork:
-        return self.module[0]
-
-    @property
-    def egreedy(self) -> EGreedyModule | None:
-        return self.module[2] if self.explores else None
-
-    def step(self, frames: int = 1) -> None:
-        """Anneals epsilon by ``frames`` env steps (no-op without exploration)."""
-        if self.egreedy is not None:
-            self.egreedy.step(frames)
-
-    def make_primer(self, n_agents: int):
-        """The zero recurrent state at reset (see :meth:`MultiAgentGRUEncoder.make_primer`)."""
-        return self.value_network.encoder.make_primer(n_agents)
-
-    def env_transforms(self, n_agents: int):
-        """``Compose(InitTracker(), primer)``: what an env needs to run this actor."""
-        from torchrl.envs import Compose, InitTracker
-
-        return Compose(InitTracker(), self.make_primer(n_agents))
+            selector,
+            value_network.n_actions,
+            action_key=action_key,
+            action_spec=action_spec,
+            eps_init=eps_init,
+            eps_end=eps_end,
+            annealing_num_steps=annealing_num_steps,
+            action_mask_key=action_mask_key,
+        )

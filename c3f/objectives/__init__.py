@@ -1,5 +1,18 @@
-"""Losses: the DCG TD loss as a TorchRL ``LossModule`` and as plain-tensor functions."""
+"""Losses: the DCG TD loss and the value-decomposition (IQL / VDN / QMIX) TD loss as TorchRL
+``LossModule`` s, and the DCG loss as plain-tensor functions."""
 
+from c3f.objectives.common import EpisodeTDLoss, masked_td_loss, n_step_target
 from c3f.objectives.dcg import DCGLoss, dcg_bootstrap_value, dcg_loss, dcg_td_loss
+from c3f.objectives.value_decomposition import ValueDecompositionLoss, ValueDecompositionNetwork
 
-__all__ = ["DCGLoss", "dcg_bootstrap_value", "dcg_loss", "dcg_td_loss"]
+__all__ = [
+    "DCGLoss",
+    "EpisodeTDLoss",
+    "ValueDecompositionLoss",
+    "ValueDecompositionNetwork",
+    "dcg_bootstrap_value",
+    "dcg_loss",
+    "dcg_td_loss",
+    "masked_td_loss",
+    "n_step_target",
+]

@@ -11,29 +11,29 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.modules import set_recurrent_mode
-from torchrl.objectives import LossModule
-from torchrl.objectives.utils import ValueEstimators, default_value_kwargs, distance_loss
-from torchrl.objectives.value import TD0Estimator, TD1Estimator, TDLambdaEstimator
 
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
 from c3f.modules.maxplus import joint_q, max_plus
 from c3f.modules.network import DCGValueNetwork
+from c3f.objectives.common import (
+    LOSS_FUNCTIONS,
+    EpisodeLossKeys,
+    EpisodeTDLoss,
+    NStepEstimator,
+    _step_shaped,
+    _tuple,
+    _unmask_padding,
+    masked_td_loss,
+    n_step_target,
+    td_summary,
+)
 
-__all__ = ["DCGLoss", "dcg_bootstrap_value", "dcg_loss", "dcg_td_loss", "n_step_target"]
+__all__ = ["DCGLoss", "NStepEstimator", "dcg_bootstrap_value", "dcg_loss", "dcg_td_loss", "n_step_target"]
 
-_LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
-
-
-def _step_shaped(name: str, value: torch.Tensor, batch: torch.Size) -> torch.Tensor:
-    """Accepts ``[*B]`` or pymarl's ``[*B, 1]`` per-step tensors; returns ``[*B]``."""
-    if value.shape == batch:
-        return value
-    if value.shape == (*batch, 1):
-        return value.squeeze(-1)
-    raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {tuple(batch)} or {(*batch, 1)}")
+#: Eq. (3)'s reduction, the masked mean of the squared TD errors (the name DCG code calls).
+dcg_td_loss = masked_td_loss
 
 
 @torch.no_grad()
@@ -78,141 +78,6 @@ def dcg_bootstrap_value(
     if next_target_state_value is not None:
         value = value + _step_shaped("next_target_state_value", next_target_state_value, value.shape)
     return value
-
-
-def dcg_td_loss(
-    q_taken: torch.Tensor,
-    target: torch.Tensor,
-    mask: torch.Tensor | None = None,
-    loss_function: str = "l2",
-) -> torch.Tensor:
-    """The masked mean TD loss ``sum(mask * d(Q, y)) / sum(mask)`` (pymarl's reduction).
-
-    Args:
-        q_taken: ``[*B]`` joint values of the taken actions.
-        target: ``[*B]`` TD targets (treated as constants).
-        mask: bool ``[*B]`` (or ``[*B, 1]``) of valid steps (False = padding), or None.
-        loss_function: ``"l2"`` (squared error, eq. 3), ``"smooth_l1"`` or ``"l1"``.
-
-    Examples:
-        >>> dcg_td_loss(torch.tensor([1.0, 5.0]), torch.tensor([3.0, 0.0]), torch.tensor([True, False]))
-        tensor(4.)
-    """
-    if loss_function not in _LOSS_FUNCTIONS:
-        raise ValueError(f"loss_function={loss_function!r}; expected one of {_LOSS_FUNCTIONS}")
-    target = _step_shaped("target", target, q_taken.shape)
-    distance = distance_loss(q_taken, target.detach(), loss_function)
-    if mask is None:
-        return distance.mean()
-    mask = _step_shaped("mask", mask, q_taken.shape)
-    if mask.dtype != torch.bool:
-        raise ValueError(f"mask has dtype {mask.dtype}; expected torch.bool")
-    return (distance * mask).sum() / mask.sum().clamp_min(1)
-
-
-def n_step_target(
-    reward: torch.Tensor,
-    next_value: torch.Tensor,
-    done: torch.Tensor,
-    terminated: torch.Tensor,
-    *,
-    gamma: float,
-    n_steps: int,
-) -> torch.Tensor:
-    """n-step TD targets along the last (time) dimension of ``[*B, T]`` sequences.
-
-    ``y_t = sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - terminated_{t+m-1}) V(s_{t+m})`` with
-    ``m = min(n, steps up to and including the first done at or after t, steps left in the
-    sequence)``: the sum stops at an episode end (a truncated end bootstraps from its next value,
-    a terminated one does not) and at the sequence end, where the last ``next_value`` bootstraps.
-    ``n_steps=1`` is TD(0).
-
-    Args:
-        reward, next_value: float ``[*B, T]``; ``next_value[..., t]`` is the bootstrap value of
-            the state after step ``t``.
-        done, terminated: bool ``[*B, T]`` (``done`` = terminated or truncated).
-
-    Keyword Args:
-        gamma: discount in [0, 1].
-        n_steps: n >= 1.
-
-    Examples:
-        >>> r = torch.tensor([1.0, 2.0, 3.0])
-        >>> v = torch.tensor([10.0, 20.0, 30.0])
-        >>> d = torch.tensor([False, False, True])
-        >>> n_step_target(r, v, d, d, gamma=0.5, n_steps=2)  # 1 + .5*2 + .25*20, 2 + .5*3, 3
-        tensor([7.0000, 3.5000, 3.0000])
-    """
-    if not (isinstance(n_steps, int) and not isinstance(n_steps, bool) and n_steps >= 1):
-        raise ValueError(f"n_steps={n_steps!r}; expected an int >= 1")
-    if not 0.0 <= gamma <= 1.0:
-        raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
-    for name, value in (("next_value", next_value), ("done", done), ("terminated", terminated)):
-        if value.shape != reward.shape:
-            raise ValueError(
-                f"{name} has shape {tuple(value.shape)}; expected {tuple(reward.shape)} (reward's)"
-            )
-    for name, value in (("done", done), ("terminated", terminated)):
-        if value.dtype != torch.bool:
-            raise ValueError(f"{name} has dtype {value.dtype}; expected torch.bool")
-    T = reward.shape[-1]
-    target = torch.zeros_like(reward)
-    running = torch.ones_like(reward, dtype=torch.bool)  # the sum for start t still goes on
-    discount = torch.ones_like(reward)
-    # Walk k = 0..n-1 steps ahead of every start t at once; the shifted tensors are [*B, T - k].
-    for k in range(min(n_steps, T)):
-        idx = slice(k, T)
-        live = running[..., : T - k]
-        r, d, term, v = reward[..., idx], done[..., idx], terminated[..., idx], next_value[..., idx]
-        target[..., : T - k] += torch.where(live, discount[..., : T - k] * r, 0.0)
-        # Bootstrap where the sum stops after this step: an episode end, the n-th step or the
-        # sequence's last step.
-        stops = live & (d | (k == n_steps - 1))
-        stops[..., -1] |= live[..., -1]  # the start whose window reaches the sequence end
-        boot = gamma * discount[..., : T - k] * (~term).to(reward.dtype) * v
-        target[..., : T - k] += torch.where(stops, boot, 0.0)
-        running[..., : T - k] = live & ~stops
-        discount[..., : T - k] *= gamma
-    return target
-
-
-class NStepEstimator:
-    """The value estimator of ``DCGLoss.make_value_estimator("nstep", n_steps=n)``: the targets of
-    :func:`n_step_target` from a ``[*B, T]`` TensorDict, in the shape of TorchRL's estimators
-    (``set_keys``, ``value_estimate(tensordict, next_value=...)``)."""
-
-    def __init__(self, *, gamma: float, n_steps: int) -> None:
-        if not (isinstance(gamma, (int, float)) and 0.0 <= gamma <= 1.0):
-            raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
-        if not (isinstance(n_steps, int) and not isinstance(n_steps, bool) and n_steps >= 1):
-            raise ValueError(f"n_steps={n_steps!r}; expected an int >= 1")
-        self.gamma, self.n_steps = float(gamma), n_steps
-        self.keys = {"reward": "reward", "done": "done", "terminated": "terminated"}
-
-    def set_keys(self, **keys: NestedKey) -> None:
-        self.keys.update({k: v for k, v in keys.items() if k in self.keys})
-
-    def value_estimate(self, tensordict: TensorDictBase, next_value: torch.Tensor) -> torch.Tensor:
-        def step(name: str) -> torch.Tensor:
-            return tensordict.get(("next", *_tuple(self.keys[name]))).squeeze(-1)
-
-        target = n_step_target(
-            step("reward"),
-            next_value.squeeze(-1),
-            step("done"),
-            step("terminated"),
-            gamma=self.gamma,
-            n_steps=self.n_steps,
-        )
-        return target.unsqueeze(-1)
-
-
-def _unmask_padding(action_mask: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor | None:
-    # Padded steps carry all-False action masks; max-plus needs an available action everywhere,
-    # and their values are masked out of the loss anyway.
-    if action_mask is None or mask is None:
-        return action_mask
-    return action_mask | ~mask[..., None, None]
 
 
 def dcg_loss(
@@ -302,7 +167,7 @@ def dcg_loss(
     return dcg_td_loss(q_taken, target, step_mask, loss_function)
 
 
-class DCGLoss(LossModule):
+class DCGLoss(EpisodeTDLoss):
     """The Deep Coordination Graph TD loss (eq. 3) as a TorchRL ``LossModule``.
 
     Expects sequences ``[B, T]`` (time last; e.g. whole episodes, padded, with a
@@ -353,41 +218,24 @@ class DCGLoss(LossModule):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        """Keys the loss reads; change them with :meth:`set_keys`.
+    class _AcceptedKeys(EpisodeLossKeys):
+        """Keys the loss reads; change them with :meth:`set_keys` (and those of
+        :class:`~c3f.objectives.common.EpisodeLossKeys`).
 
         Attributes:
             utilities: per-agent utilities written by the value network.
             payoffs: pairwise payoffs written by the value network.
             state_value: DCG-S bias written by the value network (if it has a state value head).
-            action: the taken joint action.
-            action_mask: available actions (at the next step, for max-plus).
             adjacency: per-step adjacency, read only with ``use_edge_mask=True``.
-            reward, done, terminated: under ``"next"``, as TorchRL envs write them.
-            value: where the joint value of the taken action is written for the estimator.
-            value_target: where the estimator writes the TD target.
-            mask: valid steps of padded sequences (absent: all steps count).
         """
 
         utilities: NestedKey = ("agents", "utilities")
         payoffs: NestedKey = "payoffs"
         state_value: NestedKey = "state_value"
-        action: NestedKey = ("agents", "action")
-        action_mask: NestedKey = ("agents", "action_mask")
         adjacency: NestedKey = ("agents", "adjacency")
-        reward: NestedKey = "reward"
-        done: NestedKey = "done"
-        terminated: NestedKey = "terminated"
-        value: NestedKey = "chosen_action_value"
-        value_target: NestedKey = "value_target"
-        advantage: NestedKey = "advantage"
-        mask: NestedKey = ("collector", "mask")
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    default_value_estimator = ValueEstimators.TD0
-    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0, ValueEstimators.TD1, ValueEstimators.TDLambda)
-    out_keys = ["loss", "td_error_abs", "q_value", "target_value"]
 
     value_network: DCGValueNetwork
     value_network_params: TensorDict
@@ -406,8 +254,8 @@ class DCGLoss(LossModule):
     ) -> None:
         if not isinstance(value_network, DCGValueNetwork):
             raise ValueError(f"value_network is a {type(value_network).__name__}; expected a DCGValueNetwork")
-        if loss_function not in _LOSS_FUNCTIONS:
-            raise ValueError(f"loss_function={loss_function!r}; expected one of {_LOSS_FUNCTIONS}")
+        if loss_function not in LOSS_FUNCTIONS:
+            raise ValueError(f"loss_function={loss_function!r}; expected one of {LOSS_FUNCTIONS}")
         super().__init__()
         self.delay_value, self.loss_function, self.use_edge_mask = delay_value, loss_function, use_edge_mask
         self.graph = value_network.graph
@@ -424,58 +272,17 @@ class DCGLoss(LossModule):
             adjacency=(value_network.group, "adjacency"),
         )
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if self._value_estimator is not None:
-            self._value_estimator.set_keys(
-                value=self.tensor_keys.value,
-                value_target=self.tensor_keys.value_target,
-                advantage=self.tensor_keys.advantage,
-                reward=self.tensor_keys.reward,
-                done=self.tensor_keys.done,
-                terminated=self.tensor_keys.terminated,
-            )
-        self._set_in_keys()
-
     def _set_in_keys(self) -> None:
-        keys = {*self._network_in_keys, self.tensor_keys.action, self.tensor_keys.action_mask}
-        keys |= {("next", *_tuple(k)) for k in self._network_in_keys if _tuple(k) != ("is_init",)}
-        keys |= {("next", *_tuple(k)) for k in (self.tensor_keys.reward, self.tensor_keys.done)}
-        keys |= {
-            ("next", *_tuple(self.tensor_keys.terminated)),
-            ("next", *_tuple(self.tensor_keys.action_mask)),
-        }
-        if self.use_edge_mask:
-            keys |= {self.tensor_keys.adjacency, ("next", *_tuple(self.tensor_keys.adjacency))}
-        self._in_keys = sorted(keys, key=str)
+        adjacency = self.tensor_keys.adjacency
+        super()._set_in_keys(*((adjacency, ("next", *_tuple(adjacency))) if self.use_edge_mask else ()))
 
-    @property
-    def in_keys(self):
-        if getattr(self, "_in_keys", None) is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    def make_value_estimator(self, value_type: ValueEstimators | str | None = None, **hyperparams) -> None:
-        """Sets the value estimator: TD(0) (default), TD(1), TD(lambda) (``lmbda=...``) or
-        ``"nstep"`` (``n_steps=n``, :func:`n_step_target`); e.g. ``gamma=0.99``."""
-        if value_type is None:
-            value_type = self.default_value_estimator
-        if value_type == "nstep":
-            self.value_type = value_type
-            self._value_estimator = NStepEstimator(**{"gamma": 0.99, **hyperparams})
-            self._forward_value_estimator_keys()
-            return
-        classes = {
-            ValueEstimators.TD0: TD0Estimator,
-            ValueEstimators.TD1: TD1Estimator,
-            ValueEstimators.TDLambda: TDLambdaEstimator,
+    def parameter_groups(self) -> dict[str, list[tuple[str, ...]]]:
+        """``encoder``, ``utility``, ``payoff`` (and ``state_value`` for DCG-S): the keys of
+        ``value_network_params`` in each module (:meth:`DCGValueNetwork.parameter_groups`)."""
+        return {
+            group: [tuple(name.split(".")) for name in names]
+            for group, names in self.value_network.parameter_groups().items()
         }
-        if value_type not in classes:
-            raise ValueError(f"value_type={value_type!r}; expected one of {[*classes, 'nstep']}")
-        self.value_type = value_type
-        hp = {**default_value_kwargs(value_type), **hyperparams}
-        # The bootstrap value comes from max-plus (passed as next_value), not from a value network.
-        self._value_estimator = classes[value_type](**hp, value_network=None)
-        self._forward_value_estimator_keys()
 
     def _edge_mask(self, td: TensorDictBase) -> torch.Tensor | None:
         return (
@@ -483,26 +290,6 @@ class DCGLoss(LossModule):
             if self.use_edge_mask
             else None
         )
-
-    def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        """Runs the network with ``params`` over the sequence, then (without gradient) one GRU step
-        further on ``"next"``: the values at ``t`` and at ``t + 1``."""
-        network_input = td.select(*self._network_in_keys, strict=False)
-        network_input.set("next", td.get("next").select(*self._network_in_keys, strict=False))
-        with params.to_module(self.value_network):
-            current = self.value_network(network_input)
-            # ("next", hidden) now holds the fresh h_t, from which the next observation continues
-            # (also across an episode end inside the sequence: h_t is the finished episode's).
-            with torch.no_grad(), set_recurrent_mode(False):
-                nxt = self.value_network(current.get("next").exclude("is_init"))
-        return current, nxt
-
-    @dispatch
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        # `.data` is a plain TensorDict: `to_module` on the TensorDictParams itself would turn the
-        # target buffers into Parameters.
-        target = self.target_value_network_params.data if self.delay_value else None
-        return self.functional_loss(tensordict, self.value_network_params, target)
 
     def functional_loss(
         self,
@@ -555,25 +342,7 @@ class DCGLoss(LossModule):
                 target_next.get(keys.state_value) if self._state_value else None,
                 **self.max_plus_kwargs,
             )
-            estimator_input = tensordict.select(
-                *[("next", *_tuple(k)) for k in (keys.reward, keys.done, keys.terminated)]
-            )
-            estimator_input.set(keys.value, q_taken.detach().unsqueeze(-1))
-            target = self.value_estimator.value_estimate(estimator_input, next_value=next_value.unsqueeze(-1))
-            target = target.squeeze(-1)
+            target = self.td_target(tensordict, next_value)
 
-        loss = dcg_td_loss(q_taken, target, mask, self.loss_function)
-        with torch.no_grad():
-            valid = torch.ones_like(q_taken, dtype=torch.bool) if mask is None else mask
-            td_error = (q_taken - target).abs()[valid]
-            q_valid = q_taken[valid]
-        return TensorDict(
-            loss=loss,
-            td_error_abs=td_error.mean(),
-            q_value=q_valid.mean(),
-            target_value=target[valid].mean(),
-        )
-
-
-def _tuple(key: NestedKey) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)
+        loss = masked_td_loss(q_taken, target, mask, self.loss_function)
+        return td_summary(q_taken, target, mask, loss)

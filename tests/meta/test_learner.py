@@ -1,31 +1,32 @@
 """The meta-learner: phases, determinism, meta-update modes, meta-test init, chunking, baseline, validation."""
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
 
+from c3f.algorithms import DCG, IQL, DCGConfig, IQLConfig
 from c3f.envs import TaskSequence, make_task, task_sequence
 from c3f.meta import (
-    DCGConfig,
-    DCGMethod,
     MetaLearner,
     MetaRates,
     SubTaskTrainer,
+    TrainerConfig,
     derive_seed,
     parameter_group_map,
 )
 
-TINY = {
-    "hidden_size": 8,
-    "batch_episodes": 2,
-    "buffer_episodes": 8,
-    "target_update_episodes": 3,
-    "eps_anneal_steps": 20,
-}
+TINY = {"hidden_size": 8, "eps_anneal_steps": 20}
+TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
 
 
-def _method(**changes):
-    return DCGMethod(DCGConfig(**{**TINY, **changes}))
+def _algorithm(**changes):
+    return DCG(DCGConfig(**{**TINY, **changes}))
+
+
+def _trainer(**changes):
+    return TrainerConfig(**{**TINY_TRAINER, **changes})
 
 
 def _nav(name, max_steps=4):
@@ -42,7 +43,7 @@ def _matrix2():
 def _learner(sequence=None, **changes):
     kwargs = {
         "mode": "fomaml",
-        "rates": MetaRates(alpha=0.1, beta_utility=0.05),
+        "rates": MetaRates(alpha=0.1, beta=0.05),
         "meta_train_episodes": 6,
         "meta_test_episodes": 4,
         "eval_every": 2,
@@ -50,8 +51,9 @@ def _learner(sequence=None, **changes):
         "seed": 3,
     }
     kwargs.update(changes)
-    method = kwargs.pop("method", _method())
-    return MetaLearner(sequence or task_sequence("matrix", "climbing"), method, **kwargs)
+    algorithm = kwargs.pop("algorithm", _algorithm())
+    kwargs.setdefault("trainer", _trainer())
+    return MetaLearner(sequence or task_sequence("matrix", "climbing"), algorithm, **kwargs)
 
 
 def _equal(a: TensorDict, b: TensorDict) -> bool:
@@ -60,7 +62,7 @@ def _equal(a: TensorDict, b: TensorDict) -> bool:
 
 
 def _groups(learner, params):
-    loss = learner.method.build(learner.train_tasks[0].make_env()).loss
+    loss = learner.algorithm.build(learner.train_tasks[0].make_env()).loss
     return parameter_group_map(loss, params)
 
 
@@ -80,24 +82,30 @@ def test_same_seed_same_meta_params_and_meta_test(mode):
 
 def test_sub_task_runs_are_independent_seeded_by_index_and_start_from_one_init():
     learner = _learner(_matrix2())
+    assert learner.trainer == _trainer() and learner.algorithm.config == DCGConfig(**TINY)
     results = learner.meta_train()
     init = learner.initial_params()
     assert _equal(init, learner.initial_params())  # fixed by the seed
     for i, result in enumerate(results):
         alone = SubTaskTrainer(
-            learner.train_tasks[i], learner.method, episodes=6, seed=derive_seed(3, 0, i), init_params=init
+            learner.train_tasks[i],
+            learner.algorithm,
+            learner.trainer,
+            episodes=6,
+            seed=derive_seed(3, 0, i),
+            init_params=init,
         ).run()
         assert _equal(result.params, alone.params)
     assert not _equal(results[0].params, results[1].params)
     # Not the per-run random init of the runs' own seeds: all of them began at `init`.
     own_init = SubTaskTrainer(
-        learner.train_tasks[0], learner.method, episodes=6, seed=derive_seed(3, 0, 0)
+        learner.train_tasks[0], learner.algorithm, learner.trainer, episodes=6, seed=derive_seed(3, 0, 0)
     ).run()
     assert not _equal(results[0].params, own_init.params)
 
 
 def test_maml_moves_away_from_the_mean_and_seed_matters():
-    learner = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta_utility=0.5))
+    learner = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta=0.5))
     results = learner.meta_train()
     meta = learner.meta_update(results)
     averaged = _learner(_matrix2(), mode="multitask").meta_update(results)
@@ -108,13 +116,13 @@ def test_maml_moves_away_from_the_mean_and_seed_matters():
 
 
 def test_reptile_beta_one_one_task_gives_the_task_params():
-    learner = _learner(mode="reptile", rates=MetaRates(alpha=0.0, beta_utility=1.0, beta_payoff=1.0))
+    learner = _learner(mode="reptile", rates=MetaRates(alpha=0.0, beta=1.0, groups={"payoff": 1.0}))
     results = learner.meta_train()
     assert _equal(learner.meta_update(results), results[0].params)
 
 
 def test_beta_payoff_zero_keeps_the_payoff_params_of_the_initial_meta_policy():
-    rates = MetaRates(alpha=0.1, beta_utility=0.5, beta_payoff=0.0)
+    rates = MetaRates(alpha=0.1, beta=0.5, groups={"payoff": 0.0})
     learner = _learner(_matrix2(), mode="maml", rates=rates, meta_updates=2)
     results = learner.meta_train()
     meta = learner.meta_update(results)
@@ -124,6 +132,20 @@ def test_beta_payoff_zero_keeps_the_payoff_params_of_the_initial_meta_policy():
     utility = [k for k, g in groups.items() if g == "utility"]
     assert payoff and all(torch.equal(meta[k], start[k]) for k in payoff)
     assert any(not torch.equal(meta[k], start[k]) for k in utility)
+
+
+def test_groups_the_rates_do_not_name_get_the_algorithm_s_default_rates():
+    # DCG's default payoff rate is 0.8 * beta: MetaRates(alpha, beta) meta-updates as if it named it.
+    learner = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta=0.5))
+    results = learner.meta_train()
+    meta = learner.meta_update(results)
+    named = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta=0.5, groups={"payoff": 0.4}))
+    assert _equal(meta, named.meta_update(results))
+    flat = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta=0.5, groups={"payoff": 0.5}))
+    other = flat.meta_update(results)
+    groups = _groups(learner, meta)
+    assert any(not torch.equal(meta[k], other[k]) for k, g in groups.items() if g == "payoff")
+    assert all(torch.equal(meta[k], other[k]) for k, g in groups.items() if g != "payoff")
 
 
 def test_maml_batches_larger_than_the_buffer_are_refused():
@@ -139,7 +161,8 @@ def test_multitask_trains_one_network_jointly_on_all_sub_tasks_and_keeps_it():
     assert [m["task"] for m in joint.episode_metrics] == [0.0, 1.0] * 6  # 2 tasks x 6 episodes
     alone = SubTaskTrainer(
         list(learner.train_tasks),
-        learner.method,
+        learner.algorithm,
+        learner.trainer,
         episodes=12,
         seed=derive_seed(3, 5),
         init_params=learner.initial_params(),
@@ -179,7 +202,12 @@ def test_chunked_fine_tune_equals_one_uninterrupted_run(tmp_path, use_workdir):
     out = learner.meta_test(meta)
     assert out["eval_at"] == [0, 2, 4, 6, 7]
     whole = SubTaskTrainer(
-        learner.test_task, learner.method, episodes=7, seed=derive_seed(3, 2), init_params=meta
+        learner.test_task,
+        learner.algorithm,
+        learner.trainer,
+        episodes=7,
+        seed=derive_seed(3, 2),
+        init_params=meta,
     ).run()
     assert _equal(out["params"], whole.params)
     assert out["episode_returns"] == whole.episode_returns
@@ -194,21 +222,42 @@ def test_evaluation_is_greedy_repeatable_and_leaves_the_rng_alone():
     assert first == learner.evaluate(params) and len(first) == 3
 
 
-def test_fine_tune_method_drives_the_meta_test_of_both_protocols():
-    fine = _method(eps_start=0.25)
-    learner = _learner(_matrix2(), fine_tune_method=fine)
+def test_fine_tune_algorithm_drives_the_meta_test_of_both_protocols():
+    fine = _algorithm().replace(eps_start=0.25)
+    assert fine.config == DCGConfig(**{**TINY, "eps_start": 0.25})
+    learner = _learner(_matrix2(), fine_tune_algorithm=fine)
+    assert learner.fine_tune_algorithm is fine
     meta = learner.meta_update(learner.meta_train())
     out = learner.meta_test(meta)
     assert out["episode_metrics"][0]["epsilon"] == 0.25  # not the training runs' 1.0
     tuned = SubTaskTrainer(
-        learner.test_task, fine, episodes=4, seed=derive_seed(3, 2), init_params=meta
+        learner.test_task, fine, learner.trainer, episodes=4, seed=derive_seed(3, 2), init_params=meta
     ).run()
     assert _equal(out["params"], tuned.params)
     transfer = learner.sequential_transfer()
     assert transfer["train_results"][0].episode_metrics[0]["epsilon"] == 1.0
     assert transfer["test"]["episode_metrics"][0]["epsilon"] == 0.25
-    with pytest.raises(ValueError, match="fine_tune_method.config.hidden_size=16; expected method.config"):
-        _learner(fine_tune_method=_method(hidden_size=16))
+    default = _learner()
+    assert default.fine_tune_algorithm is default.algorithm
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"hidden_size": 16}, {"rank": 2}, {"last_action": False}, {"graph": "cycle"}, {"state_value": True}],
+    ids=lambda changes: next(iter(changes)),
+)
+def test_a_fine_tune_algorithm_with_other_parameters_is_refused(changes):
+    (field,) = changes
+    assert field in DCG.network_fields
+    fine = _algorithm(**changes)
+    message = f"fine_tune_algorithm={fine!r}; expected one with the parameters of algorithm={_algorithm()!r}"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        _learner(fine_tune_algorithm=fine)
+
+
+def test_a_fine_tune_algorithm_of_another_kind_is_refused():
+    with pytest.raises(ValueError, match=r"fine_tune_algorithm=IQL\(.*expected one with the parameters of"):
+        _learner(fine_tune_algorithm=IQL(IQLConfig(**TINY)))
 
 
 def test_meta_test_keeps_the_evaluated_parameters():
@@ -220,7 +269,12 @@ def test_meta_test_keeps_the_evaluated_parameters():
     for params, returns in zip(out["eval_params"], out["eval_returns_all"], strict=True):
         assert learner.evaluate(params) == returns
     after_two = SubTaskTrainer(
-        learner.test_task, learner.method, episodes=2, seed=derive_seed(3, 2), init_params=meta
+        learner.test_task,
+        learner.algorithm,
+        learner.trainer,
+        episodes=2,
+        seed=derive_seed(3, 2),
+        init_params=meta,
     ).run()
     assert _equal(out["eval_params"][1], after_two.params)
 
@@ -261,7 +315,7 @@ def test_navigation_sequence_runs_and_logs_csv(tmp_path):
         eval_every=1,
         eval_episodes=1,
         workdir=tmp_path,
-        method=_method(buffer_episodes=4, batch_episodes=1),
+        trainer=_trainer(buffer_episodes=4, batch_episodes=1),
     )
     result = learner.run()
     assert len(result.meta_test["episode_returns"]) == 2
@@ -290,7 +344,7 @@ def test_skirmish_sequence_runs_through_the_same_protocol():
         meta_test_episodes=2,
         eval_every=2,
         eval_episodes=1,
-        method=_method(batch_episodes=1, buffer_episodes=4),
+        trainer=_trainer(batch_episodes=1, buffer_episodes=4),
     )
     result = learner.run()
     assert len(result.train_results) == 2 and len(result.meta_test["episode_returns"]) == 2
@@ -312,11 +366,10 @@ def test_rerun_with_workdir_resumes_to_the_same_result(tmp_path):
 
 def test_a_checkpoint_past_the_requested_episodes_is_refused(tmp_path):
     path = tmp_path / "run.pt"
-    SubTaskTrainer(make_task("matrix", "climbing"), _method(), episodes=4, seed=1, checkpoint_path=path).run()
+    task = make_task("matrix", "climbing")
+    SubTaskTrainer(task, _algorithm(), _trainer(), episodes=4, seed=1, checkpoint_path=path).run()
     with pytest.raises(ValueError, match="is at episode 4; expected at most episodes=2"):
-        SubTaskTrainer(
-            make_task("matrix", "climbing"), _method(), episodes=2, seed=1, checkpoint_path=path
-        ).run()
+        SubTaskTrainer(task, _algorithm(), _trainer(), episodes=2, seed=1, checkpoint_path=path).run()
 
 
 # -- the baseline -----------------------------------------------------------------------------------
@@ -326,14 +379,20 @@ def test_sequential_transfer_chains_the_runs():
     first, second = out["train_results"]
     chained = SubTaskTrainer(
         learner.train_tasks[1],
-        learner.method,
+        learner.algorithm,
+        learner.trainer,
         episodes=6,
         seed=derive_seed(3, 4, 1),
         init_params=first.params,
     ).run()
     assert _equal(second.params, chained.params)
     tuned = SubTaskTrainer(
-        learner.test_task, learner.method, episodes=4, seed=derive_seed(3, 2), init_params=second.params
+        learner.test_task,
+        learner.algorithm,
+        learner.trainer,
+        episodes=4,
+        seed=derive_seed(3, 2),
+        init_params=second.params,
     ).run()
     assert _equal(out["test"]["params"], tuned.params)
     assert out["test"]["eval_at"] == [0, 2, 4]
@@ -356,7 +415,9 @@ def test_sequential_transfer_chains_the_runs():
         ({"max_grad_norm": 0.0}, "max_grad_norm=0.0"),
         ({"progress": "yes"}, "progress='yes'"),
         ({"wandb": 1}, "wandb=1"),
-        ({"fine_tune_method": 3}, "fine_tune_method=3"),
+        ({"fine_tune_algorithm": 3}, "fine_tune_algorithm=3"),
+        ({"algorithm": 3}, "algorithm=3; expected a c3f.algorithms.Algorithm"),
+        ({"trainer": 3}, "trainer=3; expected a TrainerConfig"),
     ],
 )
 def test_bad_arguments(changes, match):
@@ -365,8 +426,8 @@ def test_bad_arguments(changes, match):
 
 
 def test_negative_rates_are_refused():
-    with pytest.raises(ValueError, match="beta_payoff=-0.1"):
-        _learner(rates=MetaRates(alpha=0.1, beta_utility=0.1, beta_payoff=-0.1))
+    with pytest.raises(ValueError, match=re.escape("MetaRates.groups['payoff']=-0.1")):
+        _learner(rates=MetaRates(alpha=0.1, beta=0.1, groups={"payoff": -0.1}))
 
 
 def test_empty_sequence_and_mismatched_team_sizes():

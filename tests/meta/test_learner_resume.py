@@ -10,10 +10,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from c3f.algorithms import DCG, DCGConfig
 from c3f.envs import TaskSequence, make_task
-from c3f.meta import DCGConfig, DCGMethod, MetaLearner, MetaRates
+from c3f.meta import MetaLearner, MetaRates, TrainerConfig
 
-TINY = {"hidden_size": 8, "batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
+TINY = {"hidden_size": 8}
+TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
 SETTINGS = {
     "mode": "fomaml",
     "meta_train_episodes": 12,
@@ -27,8 +29,9 @@ _SCRIPT = textwrap.dedent(
     import dataclasses, sys
     import torch
     torch.set_num_threads(1)
+    from c3f.algorithms import DCG, DCGConfig
     from c3f.envs import TaskSequence, make_task
-    from c3f.meta import DCGConfig, DCGMethod, MetaLearner, MetaRates
+    from c3f.meta import MetaLearner, MetaRates, TrainerConfig
 
     def nav(name):
         task = make_task("navigation", name)
@@ -36,8 +39,9 @@ _SCRIPT = textwrap.dedent(
 
     workdir, out = sys.argv[1], sys.argv[2]
     sequence = TaskSequence("navigation", "tiny", (nav("I"), nav("II")), nav("IV"))
-    learner = MetaLearner(sequence, DCGMethod(DCGConfig(**{tiny!r})), rates=MetaRates(alpha=0.1, beta_utility=0.05),
-                          seed=7, workdir=workdir, checkpoint_every=2, **{settings!r})
+    learner = MetaLearner(sequence, DCG(DCGConfig(**{tiny!r})), trainer=TrainerConfig(**{trainer!r}),
+                          rates=MetaRates(alpha=0.1, beta=0.05), seed=7, workdir=workdir, checkpoint_every=2,
+                          **{settings!r})
     result = learner.run()
     torch.save({{"params": result.meta_test["params"].to_dict(),
                  "returns": result.meta_test["episode_returns"],
@@ -45,7 +49,7 @@ _SCRIPT = textwrap.dedent(
                  "eval_returns": result.meta_test["eval_returns_all"],
                  "eval_params": [p.to_dict() for p in result.meta_test["eval_params"]]}}, out)
     """
-).format(tiny=TINY, settings=SETTINGS)
+).format(tiny=TINY, trainer=TINY_TRAINER, settings=SETTINGS)
 
 
 def _nav(name):
@@ -95,8 +99,9 @@ def test_killed_meta_learner_resumes_bit_identical(tmp_path, kill_when, finished
     sequence = TaskSequence("navigation", "tiny", (_nav("I"), _nav("II")), _nav("IV"))
     learner = MetaLearner(
         sequence,
-        DCGMethod(DCGConfig(**TINY)),
-        rates=MetaRates(alpha=0.1, beta_utility=0.05),
+        DCG(DCGConfig(**TINY)),
+        trainer=TrainerConfig(**TINY_TRAINER),
+        rates=MetaRates(alpha=0.1, beta=0.05),
         seed=7,
         **SETTINGS,
     )

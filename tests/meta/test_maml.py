@@ -2,11 +2,14 @@
 
 import dataclasses
 import math
+import re
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+from c3f.algorithms import DCG, QMIX, QMIXConfig
+from c3f.envs import make_task
 from c3f.meta import (
     MetaMode,
     MetaRates,
@@ -226,9 +229,9 @@ def _moved(a, b, groups):
 @pytest.mark.parametrize(
     "rates, moving",
     [
-        (MetaRates(alpha=0.1, beta_utility=0.1, beta_payoff=0.0), {"encoder", "utility", "state_value"}),
+        (MetaRates(alpha=0.1, beta=0.1, groups={"payoff": 0.0}), {"encoder", "utility", "state_value"}),
         (
-            MetaRates(alpha=0.1, beta_utility=0.0, beta_payoff=0.1, beta_encoder=0.0, beta_state_value=0.0),
+            MetaRates(alpha=0.1, beta=0.0, groups={"payoff": 0.1, "encoder": 0.0, "state_value": 0.0}),
             {"payoff"},
         ),
     ],
@@ -252,7 +255,7 @@ def test_meta_update_is_theta_minus_beta_g_per_group_by_hand():
     theta = _plain(loss.value_network_params)
     grads = theta.apply(torch.randn_like)
     before = theta.clone()
-    rates = MetaRates(alpha=0.0, beta_utility=0.5, beta_payoff=0.25, beta_encoder=2.0, beta_state_value=4.0)
+    rates = MetaRates(alpha=0.0, beta=0.5, groups={"payoff": 0.25, "encoder": 2.0, "state_value": 4.0})
     new = meta_update(theta, grads, rates, parameter_group_map(loss))
     beta = {"encoder": 2.0, "utility": 0.5, "payoff": 0.25, "state_value": 4.0}
     seen = 0
@@ -286,7 +289,7 @@ def test_reptile_with_beta_one_returns_the_task_parameters_or_their_mean():
     loss = _loss(hidden_size=4, state_size=S)
     theta = _plain(loss.value_network_params)
     groups = parameter_group_map(loss)
-    ones = MetaRates(alpha=0.0, beta_utility=1.0, beta_payoff=1.0)
+    ones = MetaRates(alpha=0.0, beta=1.0, groups={"payoff": 1.0})
     # Far from theta and on another scale, so that theta + (theta_a - theta) would round off theta_a.
     task_a = theta.apply(lambda p: 100 * torch.randn_like(p))
     task_b = theta.apply(lambda p: p + torch.randn_like(p))
@@ -297,7 +300,7 @@ def test_reptile_with_beta_one_returns_the_task_parameters_or_their_mean():
     for k in groups:
         torch.testing.assert_close(pair.get(k), (task_a.get(k) + task_b.get(k)) / 2, rtol=0, atol=1e-15)
     # General rates, per group: theta + beta_g * mean_i(theta_i - theta).
-    rates = MetaRates(alpha=0.0, beta_utility=0.3, beta_payoff=0.2, beta_encoder=0.7, beta_state_value=0.0)
+    rates = MetaRates(alpha=0.0, beta=0.3, groups={"payoff": 0.2, "encoder": 0.7, "state_value": 0.0})
     mixed = reptile_update(theta, [task_a, task_b], rates, groups)
     for k, g in groups.items():
         mean_step = ((task_a.get(k) - theta.get(k)) + (task_b.get(k) - theta.get(k))) / 2
@@ -309,7 +312,8 @@ def test_meta_step_dispatches_by_mode():
     loss = _loss(hidden_size=4)
     theta = _plain(loss.value_network_params)
     groups = parameter_group_map(loss)
-    rates = MetaRates(alpha=0.2, beta_utility=0.1)
+    # DCG's rates (payoff 0.8 * beta), so that the payoff group has a rate of its own.
+    rates = MetaRates(alpha=0.2, beta=0.1).with_defaults(DCG().default_group_rates(0.1))
     tasks = _tasks(k=1)
     task_params = [theta.apply(lambda p: p + 1.0)]
     for mode, first_order in (("maml", False), ("fomaml", True)):
@@ -325,10 +329,23 @@ def test_meta_step_dispatches_by_mode():
 
 
 def test_default_rates_follow_the_paper():
-    rates = MetaRates(alpha=0.1, beta_utility=0.01)
-    assert 0 < rates.beta_payoff < rates.beta_utility
-    assert rates.beta_encoder == rates.beta_state_value == rates.beta_utility
+    # MetaRates gives every group beta; DCG's defaults give the payoff head 0.8 * beta (beta_p < beta_u).
+    plain = MetaRates(alpha=0.1, beta=0.01)
+    assert {plain.for_group(g) for g in ("encoder", "utility", "payoff", "state_value")} == {0.01}
+    rates = plain.with_defaults(DCG().default_group_rates(plain.beta))
+    assert 0 < rates.for_group("payoff") < rates.beta
+    assert rates.for_group("payoff") == pytest.approx(0.8 * 0.01)
+    assert (
+        rates.for_group("encoder")
+        == rates.for_group("state_value")
+        == rates.for_group("utility")
+        == rates.beta
+    )
     assert {rates.for_group(g) for g in ("encoder", "utility", "state_value")} == {0.01}
+    assert rates.alpha == 0.1 and plain.groups == {}  # with_defaults returns a new MetaRates
+    # A rate the user names wins over the algorithm's default.
+    named = MetaRates(alpha=0.1, beta=0.01, groups={"payoff": 0.002})
+    assert named.with_defaults(DCG().default_group_rates(0.01)).for_group("payoff") == 0.002
     with pytest.raises(dataclasses.FrozenInstanceError):
         rates.alpha = 1.0
 
@@ -337,23 +354,60 @@ def test_default_rates_follow_the_paper():
     "field, value",
     [
         ("alpha", -0.1),
-        ("beta_utility", math.inf),
-        ("beta_payoff", math.nan),
-        ("beta_encoder", -1),
-        ("beta_state_value", "0.1"),
+        ("beta", math.inf),
+        ("payoff", math.nan),
+        ("encoder", -1),
+        ("state_value", "0.1"),
     ],
 )
 def test_bad_rates_raise_value_errors_naming_the_field(field, value):
-    kwargs = {"alpha": 0.1, "beta_utility": 0.01, field: value}
-    with pytest.raises(ValueError, match=rf"MetaRates\.{field}={value!r}"):
+    if field in ("alpha", "beta"):
+        kwargs, name = {"alpha": 0.1, "beta": 0.01, field: value}, f"MetaRates.{field}"
+    else:
+        kwargs, name = {"alpha": 0.1, "beta": 0.01, "groups": {field: value}}, f"MetaRates.groups[{field!r}]"
+    with pytest.raises(ValueError, match=re.escape(f"{name}={value!r}; expected a finite rate >= 0")):
         MetaRates(**kwargs)
+
+
+def test_bad_group_mappings_are_refused():
+    with pytest.raises(ValueError, match=r"MetaRates\.groups=0\.1; expected a mapping"):
+        MetaRates(alpha=0.1, beta=0.01, groups=0.1)
+    with pytest.raises(ValueError, match=r"MetaRates\.groups=\{1: 0\.1\}; expected a mapping"):
+        MetaRates(alpha=0.1, beta=0.01, groups={1: 0.1})
+
+
+def test_a_mixer_group_gets_its_own_rate():
+    # Group names are free: QMIX's loss has a "mixer" group, and the meta-update gives it its rate.
+    loss = QMIX(QMIXConfig(hidden_size=8)).build(make_task("navigation", "2x2").make_env()).loss
+    groups = parameter_group_map(loss)
+    assert set(groups) == set(loss.value_network_params.keys(True, True))
+    assert set(groups.values()) == {"encoder", "utility", "mixer"}
+    mixer = {("mixer", *name.split(".")) for name, _ in loss.value_network.mixer.named_parameters()}
+    assert mixer and {k for k, g in groups.items() if g == "mixer"} == mixer
+    for group, keys in loss.parameter_groups().items():
+        for key in keys:
+            assert groups[key] == group
+    theta = _plain(loss.value_network_params)
+    grads = theta.apply(torch.randn_like)
+    rates = MetaRates(alpha=0.0, beta=0.5, groups={"mixer": 0.125})
+    assert rates.for_group("mixer") == 0.125
+    new = meta_update(theta, grads, rates, groups)
+    for key in groups:
+        beta = 0.125 if key in mixer else 0.5
+        torch.testing.assert_close(new.get(key), theta.get(key) - beta * grads.get(key))
+    # Reptile too: theta + 0.125 * (theta_1 - theta) on the mixer, theta + 0.5 * (...) elsewhere.
+    task = theta.apply(lambda p: p + torch.randn_like(p))
+    moved = reptile_update(theta, [task], rates, groups)
+    for key in groups:
+        beta = 0.125 if key in mixer else 0.5
+        torch.testing.assert_close(moved.get(key), theta.get(key) + beta * (task.get(key) - theta.get(key)))
 
 
 def test_bad_inputs_raise_value_errors():
     loss = _loss()
     theta = _plain(loss.value_network_params)
     groups = parameter_group_map(loss)
-    rates = MetaRates(alpha=0.1, beta_utility=0.1)
+    rates = MetaRates(alpha=0.1, beta=0.1)
     with pytest.raises(
         ValueError, match=r"mode='sgd'; expected one of \('maml', 'fomaml', 'reptile', 'multitask'\)"
     ):
@@ -376,7 +430,11 @@ def test_bad_inputs_raise_value_errors():
         maml_meta_gradient(loss, theta, _tasks(k=1), 0.1, inner_steps=0)
     with pytest.raises(ValueError, match="a task is a TensorDict"):
         maml_meta_gradient(loss, theta, [_batch()], 0.1)
-    with pytest.raises(ValueError, match="group='mixer'"):
-        rates.for_group("mixer")
+    with pytest.raises(
+        ValueError, match="source is a object; expected a c3f loss or network with parameter_groups"
+    ):
+        parameter_group_map(object())
+    with pytest.raises(ValueError, match="source is a dict"):
+        parameter_group_map({"encoder": 1.0}, theta)
     with pytest.raises(ValueError, match="different keys"):
         meta_update(theta, theta, rates, dict(list(groups.items())[1:]))

@@ -11,17 +11,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from c3f.algorithms import DCG, DCGConfig
 from c3f.envs import make_task
-from c3f.meta import DCGConfig, DCGMethod, RunResult, SubTaskTrainer, episode_seed
-from c3f.testing import RecordingDCGMethod, params_equal
+from c3f.meta import RunResult, SubTaskTrainer, TrainerConfig, episode_seed
+from c3f.testing import RecordingDCG, params_equal
 
-TINY = {
-    "hidden_size": 8,
-    "batch_episodes": 2,
-    "buffer_episodes": 6,
-    "target_update_episodes": 3,
-    "eps_anneal_steps": 50,
-}
+TINY = {"hidden_size": 8, "eps_anneal_steps": 50}  # the algorithm's
+TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 6, "target_update_episodes": 3}
 
 
 def _nav(max_steps=6, name="I"):
@@ -29,11 +25,15 @@ def _nav(max_steps=6, name="I"):
     return task.replace_config(max_steps=max_steps)
 
 
-def _method(**changes):
-    return DCGMethod(DCGConfig(**{**TINY, **changes}))
+def _dcg(**changes):
+    return DCG(DCGConfig(**{**TINY, **changes}))
 
 
-# -- config and method ------------------------------------------------------------------------------
+def _config(**changes):
+    return TrainerConfig(**{**TINY_TRAINER, **changes})
+
+
+# -- configs and algorithm --------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "field, value",
     [
@@ -42,17 +42,11 @@ def _method(**changes):
         ("rank", 0),
         ("lr", -1e-3),
         ("lr", float("nan")),
-        ("grad_clip", 0.0),
         ("gamma", 1.5),
-        ("batch_episodes", 0),
-        ("buffer_episodes", 1),  # < batch_episodes
-        ("target_update_episodes", 0),
         ("eps_start", -0.1),
         ("eps_end", 2.0),
         ("eps_anneal_steps", 0),
         ("graph", "ring"),
-        ("reward_scale", float("inf")),
-        ("reward_loc", "1"),
         ("last_action", 1),
         ("use_adjacency", "yes"),
     ],
@@ -62,9 +56,25 @@ def test_bad_config_raises(field, value):
         DCGConfig(**{**TINY, field: value})
 
 
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("grad_clip", 0.0),
+        ("batch_episodes", 0),
+        ("buffer_episodes", 1),  # < batch_episodes
+        ("target_update_episodes", 0),
+        ("reward_scale", float("inf")),
+        ("reward_loc", "1"),
+    ],
+)
+def test_bad_trainer_config_raises(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainerConfig(**{**TINY_TRAINER, field: value})
+
+
 def test_reference_defaults():
-    cfg = DCGConfig()
-    assert (cfg.hidden_size, cfg.lr, cfg.optim_alpha, cfg.optim_eps, cfg.grad_clip, cfg.gamma) == (
+    cfg, trainer = DCGConfig(), TrainerConfig()
+    assert (cfg.hidden_size, cfg.lr, cfg.optim_alpha, cfg.optim_eps, trainer.grad_clip, cfg.gamma) == (
         64,
         5e-4,
         0.99,
@@ -72,7 +82,7 @@ def test_reference_defaults():
         10.0,
         0.99,
     )
-    assert (cfg.batch_episodes, cfg.buffer_episodes, cfg.target_update_episodes) == (32, 500, 200)
+    assert (trainer.batch_episodes, trainer.buffer_episodes, trainer.target_update_episodes) == (32, 500, 200)
     assert (cfg.eps_start, cfg.eps_end, cfg.eps_anneal_steps, cfg.graph) == (1.0, 0.05, 50_000, "full")
 
 
@@ -87,19 +97,29 @@ def test_bad_trainer_arguments_raise():
         ({"episodes": 1, "seed": 0, "on_episode": 3}, "on_episode"),
     ]:
         with pytest.raises(ValueError, match=name):
-            SubTaskTrainer(task, _method(), **kwargs)
+            SubTaskTrainer(task, _dcg(), _config(), **kwargs)
     with pytest.raises(ValueError, match="config"):
-        DCGMethod({"hidden_size": 8})
+        DCG({"hidden_size": 8})
     with pytest.raises(ValueError, match=r"task_or_env_factory=\[\]; expected a Task or an env factory"):
-        SubTaskTrainer([], _method(), episodes=1, seed=0)
+        SubTaskTrainer([], _dcg(), _config(), episodes=1, seed=0)
+    with pytest.raises(ValueError, match=r"algorithm=.*; expected a c3f.algorithms.Algorithm"):
+        SubTaskTrainer(task, DCGConfig(**TINY), _config(), episodes=1, seed=0)
+    with pytest.raises(ValueError, match=r"config=.*; expected a TrainerConfig or None"):
+        SubTaskTrainer(task, _dcg(), DCGConfig(**TINY), episodes=1, seed=0)
+    # the trainer config is optional, positional or by keyword
+    algorithm = _dcg()
+    trainer = SubTaskTrainer(task, algorithm, episodes=1, seed=0)
+    assert trainer.algorithm is algorithm and trainer.config == TrainerConfig()
+    assert SubTaskTrainer(task, algorithm, config=_config(), episodes=1, seed=0).config == _config()
 
 
 def test_build_sizes_from_specs():
     env = _nav().make_env()
-    parts = _method(rank=2).build(env)
-    net = parts.value_network
+    parts = _dcg(rank=2).build(env)
+    net = parts.loss.value_network
     assert net.graph.n_agents == env.n_agents and net.n_actions == env.n_actions
-    assert parts.actor.value_network is net and parts.actor.egreedy is not None
+    assert parts.policy.value_network is net and parts.exploration is not None
+    assert parts.exploration is parts.policy.egreedy
     assert isinstance(parts.optimizer, torch.optim.RMSprop)
     group = parts.optimizer.param_groups[0]
     assert (group["lr"], group["alpha"], group["eps"]) == (TINY.get("lr", 5e-4), 0.99, 1e-5)
@@ -107,8 +127,8 @@ def test_build_sizes_from_specs():
 
 # -- the run ----------------------------------------------------------------------------------------
 def test_run_result_and_buffer_layout():
-    method = RecordingDCGMethod(DCGConfig(**TINY))
-    result = SubTaskTrainer(_nav(6), method, episodes=4, seed=0, episode_limit=8).run()
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    result = SubTaskTrainer(_nav(6), algorithm, _config(), episodes=4, seed=0, episode_limit=8).run()
     assert isinstance(result, RunResult)
     assert len(result.episode_returns) == len(result.episode_metrics) == 4
     assert [m["length"] for m in result.episode_metrics] == [6.0] * 4
@@ -120,15 +140,15 @@ def test_run_result_and_buffer_layout():
     assert batch["collector", "mask"].sum(-1).tolist() == [6, 6]
     assert batch["is_init"][:, 0].all() and not batch["is_init"][:, 1:6].any()
     # the actor acts with the trained parameters (shared with the loss)
-    trained = TensorDict.from_module(method.parts.value_network).data
+    trained = TensorDict.from_module(algorithm.parts.policy.value_network).data
     assert params_equal(trained, result.params)
 
 
 def test_same_seed_identical_params_different_seed_different():
-    method = _method()
-    a = SubTaskTrainer(_nav(), method, episodes=5, seed=3).run()
-    b = SubTaskTrainer(_nav(), method, episodes=5, seed=3).run()
-    c = SubTaskTrainer(_nav(), method, episodes=5, seed=4).run()
+    algorithm = _dcg()
+    a = SubTaskTrainer(_nav(), algorithm, _config(), episodes=5, seed=3).run()
+    b = SubTaskTrainer(_nav(), algorithm, _config(), episodes=5, seed=3).run()
+    c = SubTaskTrainer(_nav(), algorithm, _config(), episodes=5, seed=4).run()
     assert params_equal(a.params, b.params) and a.episode_returns == b.episode_returns
     assert not params_equal(a.params, c.params)
     assert a.episode_returns != c.episode_returns
@@ -136,49 +156,56 @@ def test_same_seed_identical_params_different_seed_different():
 
 def test_run_leaves_the_global_rng_alone():
     state = torch.random.get_rng_state()
-    SubTaskTrainer(make_task("matrix", "climbing"), _method(), episodes=3, seed=0).run()
+    SubTaskTrainer(make_task("matrix", "climbing"), _dcg(), _config(), episodes=3, seed=0).run()
     assert torch.equal(torch.random.get_rng_state(), state)
 
 
 def test_loss_called_once_per_episode_after_warm_up():
-    method = RecordingDCGMethod(DCGConfig(**{**TINY, "batch_episodes": 3, "buffer_episodes": 4}))
-    result = SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=7, seed=0).run()
-    assert method.loss_calls == 7 - 3 + 1
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    config = _config(batch_episodes=3, buffer_episodes=4)
+    result = SubTaskTrainer(make_task("matrix", "climbing"), algorithm, config, episodes=7, seed=0).run()
+    assert algorithm.loss_calls == 7 - 3 + 1
     losses = [m["loss"] for m in result.episode_metrics]
     assert all(x != x for x in losses[:2]) and all(x == x for x in losses[2:])  # NaN before learning
     assert len(result.replay_buffer) == 4  # FIFO at capacity
 
 
 def test_hard_target_copy_every_target_update_episodes():
-    method = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update_episodes": 2}))
-    SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=4, seed=0).run()
-    loss = method.parts.loss
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    SubTaskTrainer(
+        make_task("matrix", "climbing"), algorithm, _config(target_update_episodes=2), episodes=4, seed=0
+    ).run()
+    loss = algorithm.parts.loss
     assert params_equal(loss.value_network_params.data, loss.target_value_network_params.data)  # copied at 4
-    method = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update_episodes": 2}))
-    SubTaskTrainer(make_task("matrix", "climbing"), method, episodes=5, seed=0).run()
-    loss = method.parts.loss
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    SubTaskTrainer(
+        make_task("matrix", "climbing"), algorithm, _config(target_update_episodes=2), episodes=5, seed=0
+    ).run()
+    loss = algorithm.parts.loss
     assert not params_equal(loss.value_network_params.data, loss.target_value_network_params.data)  # step 5
 
 
 def test_init_params_are_used():
     task = make_task("matrix", "climbing")
-    donor = SubTaskTrainer(task, _method(), episodes=4, seed=7).run().params
+    donor = SubTaskTrainer(task, _dcg(), _config(), episodes=4, seed=7).run().params
     # no learning (batch never fills): the result is exactly the loaded parameters
-    method = RecordingDCGMethod(DCGConfig(**{**TINY, "batch_episodes": 5}))
-    loaded = SubTaskTrainer(task, method, episodes=2, seed=0, init_params=donor).run()
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    loaded = SubTaskTrainer(
+        task, algorithm, _config(batch_episodes=5), episodes=2, seed=0, init_params=donor
+    ).run()
     assert params_equal(loaded.params, donor)
-    assert params_equal(method.parts.loss.target_value_network_params.data, donor)
-    fresh = SubTaskTrainer(task, _method(batch_episodes=5), episodes=2, seed=0).run()
+    assert params_equal(algorithm.parts.loss.target_value_network_params.data, donor)
+    fresh = SubTaskTrainer(task, _dcg(), _config(batch_episodes=5), episodes=2, seed=0).run()
     assert not params_equal(fresh.params, donor)
     # a plain nested dict works as well
     again = SubTaskTrainer(
-        task, _method(batch_episodes=5), episodes=0, seed=0, init_params=donor.to_dict()
+        task, _dcg(), _config(batch_episodes=5), episodes=0, seed=0, init_params=donor.to_dict()
     ).run()
     assert params_equal(again.params, donor)
 
 
 def test_episode_limit_truncates_longer_episodes():
-    result = SubTaskTrainer(_nav(10), _method(), episodes=3, seed=0, episode_limit=4).run()
+    result = SubTaskTrainer(_nav(10), _dcg(), _config(), episodes=3, seed=0, episode_limit=4).run()
     assert [m["length"] for m in result.episode_metrics] == [4.0] * 3
     batch = result.replay_buffer.sample()
     assert batch.batch_size == (2, 4) and batch["next", "truncated"][:, -1].all()
@@ -191,7 +218,9 @@ def test_env_seed_depends_on_seed_and_episode():
 
 
 def test_dynamic_graph_runs():
-    result = SubTaskTrainer(_nav(), _method(use_adjacency=True, graph="cycle"), episodes=3, seed=0).run()
+    result = SubTaskTrainer(
+        _nav(), _dcg(use_adjacency=True, graph="cycle"), _config(), episodes=3, seed=0
+    ).run()
     assert (
         len(result.episode_returns) == 3
         and result.episode_metrics[-1]["loss"] == result.episode_metrics[-1]["loss"]
@@ -201,9 +230,9 @@ def test_dynamic_graph_runs():
 # -- checkpoints ------------------------------------------------------------------------------------
 def test_checkpoint_is_atomic_and_loads_weights_only(tmp_path):
     path = tmp_path / "run.pt"
-    method = _method()
+    algorithm = _dcg()
     result = SubTaskTrainer(
-        _nav(), method, episodes=5, seed=0, checkpoint_path=path, checkpoint_every=2
+        _nav(), algorithm, _config(), episodes=5, seed=0, checkpoint_path=path, checkpoint_every=2
     ).run()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.pt"]  # no .tmp left behind
     state = torch.load(path, weights_only=True)
@@ -211,31 +240,35 @@ def test_checkpoint_is_atomic_and_loads_weights_only(tmp_path):
     assert {"params", "target_params", "optimizer", "epsilon", "replay_buffer", "rng_state"} <= set(state)
     assert params_equal(TensorDict(state["params"]), result.params)
     # a finished run resumes to the same result without training further
-    method = RecordingDCGMethod(DCGConfig(**TINY))
-    again = SubTaskTrainer(_nav(), method, episodes=5, seed=0, checkpoint_path=path).run()
-    assert method.loss_calls == 0
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    again = SubTaskTrainer(_nav(), algorithm, _config(), episodes=5, seed=0, checkpoint_path=path).run()
+    assert algorithm.loss_calls == 0
     assert params_equal(again.params, result.params) and again.episode_returns == result.episode_returns
     assert len(again.replay_buffer) == len(result.replay_buffer)
     # a checkpoint of another seed is refused
     with pytest.raises(ValueError, match="seed"):
-        SubTaskTrainer(_nav(), _method(), episodes=5, seed=1, checkpoint_path=path).run()
+        SubTaskTrainer(_nav(), _dcg(), _config(), episodes=5, seed=1, checkpoint_path=path).run()
 
 
 def test_resume_in_process_matches_uninterrupted(tmp_path):
     path = tmp_path / "run.pt"
-    full = SubTaskTrainer(_nav(), _method(), episodes=9, seed=2).run()
+    full = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=9, seed=2).run()
     # stop after 4 episodes (checkpoint at 4), then continue to 9 from the checkpoint
-    SubTaskTrainer(_nav(), _method(), episodes=4, seed=2, checkpoint_path=path, checkpoint_every=4).run()
+    SubTaskTrainer(
+        _nav(), _dcg(), _config(), episodes=4, seed=2, checkpoint_path=path, checkpoint_every=4
+    ).run()
     resumed = SubTaskTrainer(
-        _nav(), _method(), episodes=9, seed=2, checkpoint_path=path, checkpoint_every=4
+        _nav(), _dcg(), _config(), episodes=9, seed=2, checkpoint_path=path, checkpoint_every=4
     ).run()
     assert params_equal(full.params, resumed.params)
     assert full.episode_returns == resumed.episode_returns
 
 
 def test_reward_scaling_changes_the_learning_signal_not_the_recorded_returns():
-    raw = SubTaskTrainer(_nav(), _method(), episodes=2, seed=4).run()
-    scaled = SubTaskTrainer(_nav(), _method(reward_scale=0.5, reward_loc=-1.0), episodes=2, seed=4).run()
+    raw = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=2, seed=4).run()
+    scaled = SubTaskTrainer(
+        _nav(), _dcg(), _config(reward_scale=0.5, reward_loc=-1.0), episodes=2, seed=4
+    ).run()
     # Before the first update (batch_episodes=2) both runs act alike: same episodes, same returns.
     assert scaled.episode_returns == raw.episode_returns
     r_raw, r_scaled = raw.replay_buffer[:]["next", "reward"], scaled.replay_buffer[:]["next", "reward"]
@@ -244,7 +277,7 @@ def test_reward_scaling_changes_the_learning_signal_not_the_recorded_returns():
 
 
 def test_the_buffer_keeps_no_recurrent_state_the_loss_recomputes_it():
-    result = SubTaskTrainer(_nav(), _method(), episodes=2, seed=0).run()
+    result = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=2, seed=0).run()
     keys = set(result.replay_buffer[:].keys(True, True))
     assert ("agents", "rnn_hidden") not in keys and ("next", "agents", "rnn_hidden") not in keys
     assert ("agents", "observation") in keys and ("next", "agents", "observation") in keys
@@ -254,9 +287,9 @@ def test_on_episode_sees_every_trained_episode_once_also_across_a_resume(tmp_pat
     calls = []
     hook = lambda episode, row: calls.append((episode, row["return"]))  # noqa: E731
     path = tmp_path / "run.pt"
-    SubTaskTrainer(_nav(), _method(), episodes=4, seed=2, checkpoint_path=path, on_episode=hook).run()
+    SubTaskTrainer(_nav(), _dcg(), _config(), episodes=4, seed=2, checkpoint_path=path, on_episode=hook).run()
     result = SubTaskTrainer(
-        _nav(), _method(), episodes=7, seed=2, checkpoint_path=path, on_episode=hook
+        _nav(), _dcg(), _config(), episodes=7, seed=2, checkpoint_path=path, on_episode=hook
     ).run()
     assert [e for e, _ in calls] == list(range(7))
     assert [r for _, r in calls] == result.episode_returns
@@ -265,25 +298,27 @@ def test_on_episode_sees_every_trained_episode_once_also_across_a_resume(tmp_pat
 # -- joint training on several tasks (the multitask ablation) ---------------------------------------
 def test_joint_training_alternates_the_tasks_into_one_buffer_padded_to_the_longest():
     tasks = [_nav(4, "I"), _nav(6, "II")]
-    method = RecordingDCGMethod(DCGConfig(**TINY))
-    result = SubTaskTrainer(tasks, method, episodes=5, seed=1).run()
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    result = SubTaskTrainer(tasks, algorithm, _config(), episodes=5, seed=1).run()
     assert [m["task"] for m in result.episode_metrics] == [0.0, 1.0, 0.0, 1.0, 0.0]
     assert [m["length"] for m in result.episode_metrics] == [4.0, 6.0, 4.0, 6.0, 4.0]
     assert len(result.replay_buffer) == 5
     stored = result.replay_buffer[:]
     assert stored.batch_size == (5, 6)  # padded to task II's limit
     assert stored["collector", "mask"].sum(-1).tolist() == [4, 6, 4, 6, 4]
-    again = SubTaskTrainer(tasks, _method(), episodes=5, seed=1).run()
+    again = SubTaskTrainer(tasks, _dcg(), _config(), episodes=5, seed=1).run()
     assert params_equal(result.params, again.params)
     # one task in a list is the plain single-task run
-    single = SubTaskTrainer(_nav(4, "I"), _method(), episodes=3, seed=1).run()
-    listed = SubTaskTrainer([_nav(4, "I")], _method(), episodes=3, seed=1).run()
+    single = SubTaskTrainer(_nav(4, "I"), _dcg(), _config(), episodes=3, seed=1).run()
+    listed = SubTaskTrainer([_nav(4, "I")], _dcg(), _config(), episodes=3, seed=1).run()
     assert params_equal(single.params, listed.params) and single.episode_returns == listed.episode_returns
 
 
 def test_joint_training_refuses_tasks_of_different_sizes():
     with pytest.raises(ValueError, match="different .* sizes"):
-        SubTaskTrainer([_nav(4), make_task("matrix", "climbing")], _method(), episodes=1, seed=0).run()
+        SubTaskTrainer(
+            [_nav(4), make_task("matrix", "climbing")], _dcg(), _config(), episodes=1, seed=0
+        ).run()
 
 
 _SCRIPT = textwrap.dedent(
@@ -293,15 +328,16 @@ _SCRIPT = textwrap.dedent(
     import torch
     torch.set_num_threads(1)
     from c3f.envs import make_task
-    from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer
+    from c3f.algorithms import DCG, DCGConfig
+    from c3f.meta import SubTaskTrainer, TrainerConfig
     path, out, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
     task = make_task("navigation", "I")
     task = task.replace_config(max_steps=6)
-    method = DCGMethod(DCGConfig(**{tiny!r}))
-    result = SubTaskTrainer(task, method, episodes=episodes, seed=5, checkpoint_path=path, checkpoint_every=3).run()
+    algorithm, config = DCG(DCGConfig(**{tiny!r})), TrainerConfig(**{tiny_trainer!r})
+    result = SubTaskTrainer(task, algorithm, config, episodes=episodes, seed=5, checkpoint_path=path, checkpoint_every=3).run()
     torch.save({{"params": result.params.to_dict(), "returns": result.episode_returns}}, out)
     """
-).format(tiny=TINY)
+).format(tiny=TINY, tiny_trainer=TINY_TRAINER)
 
 
 def _python(script: Path, *args) -> subprocess.Popen:
@@ -331,6 +367,6 @@ def test_killed_subprocess_resumes_bit_identical(tmp_path):
     assert resumed.wait(timeout=300) == 0
     result = torch.load(out, weights_only=True)
 
-    full = SubTaskTrainer(_nav(), _method(), episodes=episodes, seed=5).run()
+    full = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=episodes, seed=5).run()
     assert params_equal(TensorDict(result["params"]), full.params)
     assert result["returns"] == full.episode_returns

@@ -7,22 +7,19 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExcludeTransform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import ValueEstimators
+from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 
+from c3f.algorithms import DCG, DCGConfig
 from c3f.envs import make_task
-from c3f.meta import DCGConfig, DCGMethod, SubTaskTrainer, episode_seed, greedy_returns
+from c3f.meta import SubTaskTrainer, TrainerConfig, episode_seed, greedy_returns
+from c3f.meta.training import make_target_updater
 from c3f.modules import CoordinationGraph, DCGValueNetwork
 from c3f.objectives import DCGLoss
 from c3f.objectives.dcg import n_step_target
-from c3f.testing import RecordingDCGMethod, fake_dcg_batch, params_equal
+from c3f.testing import RecordingDCG, fake_dcg_batch, params_equal
 
-TINY = {
-    "hidden_size": 8,
-    "batch_episodes": 2,
-    "buffer_episodes": 8,
-    "target_update_episodes": 3,
-    "eps_anneal_steps": 50,
-}
+TINY = {"hidden_size": 8, "eps_anneal_steps": 50}  # the algorithm's
+TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
 
 
 def _nav(max_steps=5, name="I"):
@@ -30,8 +27,12 @@ def _nav(max_steps=5, name="I"):
     return task.replace_config(max_steps=max_steps)
 
 
-def _method(**changes):
-    return DCGMethod(DCGConfig(**{**TINY, **changes}))
+def _dcg(**changes):
+    return DCG(DCGConfig(**{**TINY, **changes}))
+
+
+def _config(**changes):
+    return TrainerConfig(**{**TINY_TRAINER, **changes})
 
 
 # -- bad values --------------------------------------------------------------------------------------
@@ -42,14 +43,6 @@ def _method(**changes):
         ("value_estimator", "td2"),
         ("n_steps", 0),
         ("td_lambda", 1.5),
-        ("episodes_per_poll", 0),
-        ("updates_per_episode", 0),
-        ("updates_per_episode", 1.5),
-        ("target_update", "soft"),
-        ("polyak_tau", 0.0),
-        ("polyak_tau", 1.5),
-        ("potential_shaping", -1.0),
-        ("potential_shaping", float("nan")),
         ("state_value", 1),
     ],
 )
@@ -58,21 +51,39 @@ def test_bad_option_raises_naming_it(field, value):
         DCGConfig(**{**TINY, field: value})
 
 
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("episodes_per_poll", 0),
+        ("updates_per_episode", 0),
+        ("updates_per_episode", 1.5),
+        ("target_update", "soft"),
+        ("polyak_tau", 0.0),
+        ("polyak_tau", 1.5),
+        ("potential_shaping", -1.0),
+        ("potential_shaping", float("nan")),
+    ],
+)
+def test_bad_trainer_option_raises_naming_it(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainerConfig(**{**TINY_TRAINER, field: value})
+
+
 def test_episodes_must_be_a_multiple_of_episodes_per_poll():
     with pytest.raises(ValueError, match=r"episodes=5; expected a multiple of episodes_per_poll=2"):
-        SubTaskTrainer(_nav(), _method(episodes_per_poll=2), episodes=5, seed=0)
+        SubTaskTrainer(_nav(), _dcg(), _config(episodes_per_poll=2), episodes=5, seed=0)
 
 
 def test_shaping_needs_a_potential():
     with pytest.raises(ValueError, match="potential_shaping=1.0"):
         SubTaskTrainer(
-            make_task("matrix", "climbing"), _method(potential_shaping=1.0), episodes=1, seed=0
+            make_task("matrix", "climbing"), _dcg(), _config(potential_shaping=1.0), episodes=1, seed=0
         ).run()
 
 
 def test_dcg_s_needs_a_state():
     with pytest.raises(ValueError, match="state_value=True"):
-        _method(state_value=True).build(_nav().make_env().append_transform(ExcludeTransform("state")))
+        _dcg(state_value=True).build(_nav().make_env().append_transform(ExcludeTransform("state")))
 
 
 # -- n-step targets ---------------------------------------------------------------------------------
@@ -142,7 +153,7 @@ def test_dcg_loss_nstep_1_is_td0_and_nstep_T_is_td1():
 
 @pytest.mark.parametrize("estimator", ["td0", "nstep", "td_lambda"])
 def test_config_reaches_the_value_estimator(estimator):
-    parts = _method(value_estimator=estimator, n_steps=4, td_lambda=0.7).build(_nav().make_env())
+    parts = _dcg(value_estimator=estimator, n_steps=4, td_lambda=0.7).build(_nav().make_env())
     est = parts.loss.value_estimator
     if estimator == "nstep":
         assert est.n_steps == 4 and est.gamma == 0.99
@@ -157,26 +168,28 @@ def test_k_episodes_per_poll_equal_k_single_polls_on_the_same_seeds():
     """A poll of k worlds (world i seeded episode_seed(seed, first) + i) == k one-world episodes
     on those seeds, with the same (greedy, not yet trained) policy."""
     task = _nav(6)
-    greedy = {"eps_start": 0.0, "eps_end": 0.0, "batch_episodes": 8}  # no learning within 6 episodes
-    method = _method(**greedy, episodes_per_poll=3)
-    result = SubTaskTrainer(task, method, episodes=6, seed=0).run()
+    greedy = {"eps_start": 0.0, "eps_end": 0.0}
+    algorithm = _dcg(**greedy)
+    config = _config(batch_episodes=8, episodes_per_poll=3)  # no learning within 6 episodes
+    result = SubTaskTrainer(task, algorithm, config, episodes=6, seed=0).run()
     stored = result.replay_buffer.storage[:6]
     torch.manual_seed(0)  # the trainer builds its components right after seeding with its seed
-    parts = _method(**greedy).build(task.make_env())
+    parts = _dcg(**greedy).build(task.make_env())
     assert params_equal(parts.loss.value_network_params.data, result.params)
     for episode in range(6):
         first, i = divmod(episode, 3)
         env = parts.acting_env(task.make_env(), 6)
         env.set_seed(episode_seed(0, 3 * first) + i)
         with set_exploration_type(ExplorationType.RANDOM):  # as the collector; epsilon is 0
-            rollout = env.rollout(6, parts.actor, break_when_any_done=False)
+            rollout = env.rollout(6, parts.policy, break_when_any_done=False)
         assert torch.equal(rollout["agents", "action"], stored["agents", "action"][episode])
         assert torch.allclose(rollout["next", "reward"].sum(), torch.tensor(result.episode_returns[episode]))
 
 
 def test_k_per_poll_metrics_epsilon_and_checkpoint_resume(tmp_path):
-    method = _method(episodes_per_poll=2, updates_per_episode=2, target_update="polyak", polyak_tau=0.1)
-    full = SubTaskTrainer(_nav(), method, episodes=8, seed=1).run()
+    algorithm = _dcg()
+    config = _config(episodes_per_poll=2, updates_per_episode=2, target_update="polyak", polyak_tau=0.1)
+    full = SubTaskTrainer(_nav(), algorithm, config, episodes=8, seed=1).run()
     rows = full.episode_metrics
     assert len(rows) == 8 and [r["length"] for r in rows] == [5.0] * 8
     # epsilon is that of the poll: 1 - 0.95 * (10 steps per poll) / 50
@@ -185,9 +198,11 @@ def test_k_per_poll_metrics_epsilon_and_checkpoint_resume(tmp_path):
     # learning starts once 2 episodes are stored, i.e. in the first poll
     assert all(r["q_value"] == r["q_value"] and r["grad_norm"] > 0 for r in rows)
     path = tmp_path / "ck.pt"
-    SubTaskTrainer(_nav(), method, episodes=4, seed=1, checkpoint_path=path, checkpoint_every=2).run()
+    SubTaskTrainer(
+        _nav(), algorithm, config, episodes=4, seed=1, checkpoint_path=path, checkpoint_every=2
+    ).run()
     resumed = SubTaskTrainer(
-        _nav(), method, episodes=8, seed=1, checkpoint_path=path, checkpoint_every=2
+        _nav(), algorithm, config, episodes=8, seed=1, checkpoint_path=path, checkpoint_every=2
     ).run()
     assert params_equal(full.params, resumed.params) and full.episode_returns == resumed.episode_returns
 
@@ -195,24 +210,26 @@ def test_k_per_poll_metrics_epsilon_and_checkpoint_resume(tmp_path):
 # -- gradient steps per episode ---------------------------------------------------------------------------
 @pytest.mark.parametrize("k, updates", [(1, 3), (2, 2)])
 def test_gradient_steps_per_episode(k, updates):
-    method = RecordingDCGMethod(DCGConfig(**{**TINY, "episodes_per_poll": k, "updates_per_episode": updates}))
-    SubTaskTrainer(_nav(), method, episodes=6, seed=0).run()
-    polls_learning = [first for first in range(0, 6, k) if first + k >= TINY["batch_episodes"]]
-    assert method.loss_calls == len(polls_learning) * k * updates
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    SubTaskTrainer(
+        _nav(), algorithm, _config(episodes_per_poll=k, updates_per_episode=updates), episodes=6, seed=0
+    ).run()
+    polls_learning = [first for first in range(0, 6, k) if first + k >= TINY_TRAINER["batch_episodes"]]
+    assert algorithm.loss_calls == len(polls_learning) * k * updates
 
 
 def test_more_gradient_steps_change_the_result():
-    one = SubTaskTrainer(_nav(), _method(), episodes=4, seed=0).run()
-    two = SubTaskTrainer(_nav(), _method(updates_per_episode=2), episodes=4, seed=0).run()
+    one = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=4, seed=0).run()
+    two = SubTaskTrainer(_nav(), _dcg(), _config(updates_per_episode=2), episodes=4, seed=0).run()
     assert not params_equal(one.params, two.params)
 
 
 # -- target updates -----------------------------------------------------------------------------------------
 def test_polyak_tau_1_equals_a_hard_copy_every_episode():
-    hard = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update_episodes": 1}))
-    polyak = RecordingDCGMethod(DCGConfig(**{**TINY, "target_update": "polyak", "polyak_tau": 1.0}))
-    a = SubTaskTrainer(_nav(), hard, episodes=5, seed=0).run()
-    b = SubTaskTrainer(_nav(), polyak, episodes=5, seed=0).run()
+    hard, polyak = RecordingDCG(DCGConfig(**TINY)), RecordingDCG(DCGConfig(**TINY))
+    a = SubTaskTrainer(_nav(), hard, _config(target_update_episodes=1), episodes=5, seed=0).run()
+    polyak_config = _config(target_update="polyak", polyak_tau=1.0)
+    b = SubTaskTrainer(_nav(), polyak, polyak_config, episodes=5, seed=0).run()
     assert params_equal(a.params, b.params)
     assert params_equal(
         hard.parts.loss.target_value_network_params.data, polyak.parts.loss.target_value_network_params.data
@@ -223,46 +240,59 @@ def test_polyak_tau_1_equals_a_hard_copy_every_episode():
 def test_polyak_moves_the_target_by_tau():
     """After one gradient step, target = (1 - tau) * init + tau * online."""
     tau = 0.25
-    cfg = {**TINY, "batch_episodes": 2, "target_update": "polyak", "polyak_tau": tau}
-    method = RecordingDCGMethod(DCGConfig(**cfg))
-    result = SubTaskTrainer(_nav(), method, episodes=2, seed=0).run()  # one gradient step, at episode 2
-    assert method.loss_calls == 1
+    config = _config(batch_episodes=2, target_update="polyak", polyak_tau=tau)
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    result = SubTaskTrainer(
+        _nav(), algorithm, config, episodes=2, seed=0
+    ).run()  # one gradient step, at episode 2
+    assert algorithm.loss_calls == 1
     torch.manual_seed(0)
-    init = _method(**cfg).build(_nav().make_env()).loss.value_network_params.data
-    target = method.parts.loss.target_value_network_params.data
+    init = _dcg().build(_nav().make_env()).loss.value_network_params.data
+    target = algorithm.parts.loss.target_value_network_params.data
     for key in init.keys(True, True):
         assert torch.allclose(target[key], (1 - tau) * init[key] + tau * result.params[key], atol=1e-6)
 
 
+def test_the_trainer_config_picks_the_target_updater():
+    """The trainer builds the target schedule from its config (not the algorithm's components)."""
+    parts = _dcg().build(_nav().make_env())
+    hard = make_target_updater(parts.loss, _config(target_update_episodes=3))
+    # torchrl's HardUpdate copies every (interval + 1) steps: a copy every 3 episodes
+    assert isinstance(hard, HardUpdate) and hard.value_network_update_interval == 2
+    soft = make_target_updater(parts.loss, _config(target_update="polyak", polyak_tau=0.25))
+    assert isinstance(soft, SoftUpdate) and soft.eps == pytest.approx(1 - 0.25)
+
+
 # -- optimiser and DCG-S --------------------------------------------------------------------------------------
 def test_optimizer_choice():
-    parts = _method(optimizer="adam", lr=1e-3, optim_eps=1e-6).build(_nav().make_env())
+    parts = _dcg(optimizer="adam", lr=1e-3, optim_eps=1e-6).build(_nav().make_env())
     assert isinstance(parts.optimizer, torch.optim.Adam)
     assert (parts.optimizer.param_groups[0]["lr"], parts.optimizer.param_groups[0]["eps"]) == (1e-3, 1e-6)
-    adam = SubTaskTrainer(_nav(), _method(optimizer="adam"), episodes=3, seed=0).run()
-    rms = SubTaskTrainer(_nav(), _method(), episodes=3, seed=0).run()
+    adam = SubTaskTrainer(_nav(), _dcg(optimizer="adam"), _config(), episodes=3, seed=0).run()
+    rms = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=3, seed=0).run()
     assert not params_equal(adam.params, rms.params)
 
 
 def test_dcg_s_state_value_head_is_trained():
-    method = RecordingDCGMethod(DCGConfig(**{**TINY, "state_value": True}))
-    result = SubTaskTrainer(_nav(), method, episodes=3, seed=0).run()
-    assert method.parts.value_network.state_value_head is not None
-    names = method.parts.value_network.parameter_groups()["state_value"]
+    algorithm = RecordingDCG(DCGConfig(**{**TINY, "state_value": True}))
+    result = SubTaskTrainer(_nav(), algorithm, _config(), episodes=3, seed=0).run()
+    assert algorithm.parts.loss.value_network.state_value_head is not None
+    names = algorithm.parts.loss.value_network.parameter_groups()["state_value"]
     state_keys = [tuple(name.split(".")) for name in names]
     assert state_keys and all(k in result.params.keys(True, True) for k in state_keys)
     torch.manual_seed(0)
-    init = _method(state_value=True).build(_nav().make_env()).loss.value_network_params.data
+    init = _dcg(state_value=True).build(_nav().make_env()).loss.value_network_params.data
     assert any(not torch.equal(init[k], result.params[k]) for k in state_keys)
 
 
 # -- potential-based shaping ---------------------------------------------------------------------------------
 def test_shaped_learning_signal_by_hand():
-    """Stored reward = (r + k (gamma Phi(s') - Phi(s))) * scale + loc; Phi(s') = 0 at a termination."""
-    cfg = {**TINY, "gamma": 0.5, "potential_shaping": 2.0, "reward_scale": 0.1, "reward_loc": -1.0}
-    method = _method(**cfg)
-    trainer = SubTaskTrainer(_nav(), method, episodes=0, seed=0)
-    parts = method.build(_nav().make_env())
+    """Stored reward = (r + k (gamma Phi(s') - Phi(s))) * scale + loc; Phi(s') = 0 at a termination;
+    gamma is the algorithm's."""
+    algorithm = _dcg(gamma=0.5)
+    config = _config(potential_shaping=2.0, reward_scale=0.1, reward_loc=-1.0)
+    trainer = SubTaskTrainer(_nav(), algorithm, config, episodes=0, seed=0)
+    parts = algorithm.build(_nav().make_env())
     episode = TensorDict(
         {
             "potential": torch.tensor([[-4.0], [-3.0], [-1.0]]),
@@ -285,8 +315,10 @@ def test_shaped_learning_signal_by_hand():
 
 
 def test_shaping_keeps_the_recorded_returns_and_changes_learning():
-    plain = SubTaskTrainer(_nav(name="1x1"), _method(), episodes=4, seed=0).run()
-    shaped = SubTaskTrainer(_nav(name="1x1"), _method(potential_shaping=100.0), episodes=4, seed=0).run()
+    plain = SubTaskTrainer(_nav(name="1x1"), _dcg(), _config(), episodes=4, seed=0).run()
+    shaped = SubTaskTrainer(
+        _nav(name="1x1"), _dcg(), _config(potential_shaping=100.0), episodes=4, seed=0
+    ).run()
     # the first two episodes are collected before any learning, with the same init and RNG
     assert plain.episode_returns[:2] == shaped.episode_returns[:2]
     assert not params_equal(plain.params, shaped.params)
@@ -295,17 +327,17 @@ def test_shaping_keeps_the_recorded_returns_and_changes_learning():
 # -- greedy evaluation ----------------------------------------------------------------------------------------
 def test_greedy_returns_equal_one_world_greedy_rollouts():
     task = _nav(4)
-    method = _method()
-    result = SubTaskTrainer(task, method, episodes=3, seed=2).run()
-    returns = greedy_returns(method, result.params, task, worlds=3, seed=11)
-    assert returns == greedy_returns(method, result.params, task, worlds=3, seed=11)
-    parts = method.build(task.make_env())
+    algorithm = _dcg()
+    result = SubTaskTrainer(task, algorithm, _config(), episodes=3, seed=2).run()
+    returns = greedy_returns(algorithm, result.params, task, worlds=3, seed=11)
+    assert returns == greedy_returns(algorithm, result.params, task, worlds=3, seed=11)
+    parts = algorithm.build(task.make_env())
     parts.loss.value_network_params.data.update_(result.params)
     for i in range(3):
         env = parts.acting_env(task.make_env(), 4)
         env.set_seed(11 + i)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(4, parts.actor, break_when_any_done=False)
+            rollout = env.rollout(4, parts.policy, break_when_any_done=False)
         assert float(rollout["next", "reward"].sum()) == pytest.approx(returns[i], rel=1e-6)
 
 
@@ -318,36 +350,41 @@ def _ending_early(max_steps=5):
 
 def test_episodes_that_end_early_leave_nothing_for_the_next_poll():
     task = _ending_early()
-    greedy = {"eps_start": 0.0, "eps_end": 0.0, "batch_episodes": 8}  # no learning within 8 episodes
-    result = SubTaskTrainer(task, _method(**greedy, episodes_per_poll=2), episodes=8, seed=0).run()
+    greedy = {"eps_start": 0.0, "eps_end": 0.0}
+    config = _config(batch_episodes=8, episodes_per_poll=2)  # no learning within 8 episodes
+    result = SubTaskTrainer(task, _dcg(**greedy), config, episodes=8, seed=0).run()
     lengths = [int(m["length"]) for m in result.episode_metrics]
     assert min(lengths) < 5  # some episodes terminate early
     torch.manual_seed(0)
-    parts = _method(**greedy).build(task.make_env())
+    parts = _dcg(**greedy).build(task.make_env())
     for episode in range(8):
         first, i = divmod(episode, 2)
         env = parts.acting_env(task.make_env(), 5)
         env.set_seed(episode_seed(0, 2 * first) + i)
         with set_exploration_type(ExplorationType.RANDOM):
-            rollout = env.rollout(5, parts.actor, break_when_any_done=True)
+            rollout = env.rollout(5, parts.policy, break_when_any_done=True)
         assert rollout.shape[0] == lengths[episode], episode
 
 
 @pytest.mark.parametrize("k", [1, 2])
 def test_resume_is_exact_with_episodes_that_end_early(tmp_path, k):
-    method = _method(episodes_per_poll=k)
-    full = SubTaskTrainer(_ending_early(), method, episodes=8, seed=3).run()
+    algorithm, config = _dcg(), _config(episodes_per_poll=k)
+    full = SubTaskTrainer(_ending_early(), algorithm, config, episodes=8, seed=3).run()
     path = tmp_path / "ck.pt"
     for stop in (2, 6, 8):
-        part = SubTaskTrainer(_ending_early(), method, episodes=stop, seed=3, checkpoint_path=path).run()
+        part = SubTaskTrainer(
+            _ending_early(), algorithm, config, episodes=stop, seed=3, checkpoint_path=path
+        ).run()
     assert params_equal(full.params, part.params) and full.episode_returns == part.episode_returns
 
 
 def test_a_checkpoint_of_another_poll_size_is_refused(tmp_path):
     path = tmp_path / "ck.pt"
-    SubTaskTrainer(_nav(), _method(episodes_per_poll=2), episodes=2, seed=0, checkpoint_path=path).run()
+    SubTaskTrainer(
+        _nav(), _dcg(), _config(episodes_per_poll=2), episodes=2, seed=0, checkpoint_path=path
+    ).run()
     with pytest.raises(ValueError, match="episodes_per_poll=2; this run has episodes_per_poll=1"):
-        SubTaskTrainer(_nav(), _method(), episodes=4, seed=0, checkpoint_path=path).run()
+        SubTaskTrainer(_nav(), _dcg(), _config(), episodes=4, seed=0, checkpoint_path=path).run()
 
 
 def test_episode_collector_acts_with_the_policy_it_is_given():
@@ -365,10 +402,10 @@ def test_episode_collector_acts_with_the_policy_it_is_given():
             return td.set(("agents", "action"), action)
 
     task = make_task("navigation", "2x2")
-    method = DCGMethod(DCGConfig(hidden_size=8))  # epsilon 1 at the start: random actions
+    algorithm = DCG(DCGConfig(hidden_size=8))  # epsilon 1 at the start: random actions
     env = task.make_env(batch_size=[3])
-    parts = method.build(env)
-    for policy, stopped in ((None, False), (TensorDictSequential(parts.actor, StopWorldZero()), True)):
+    parts = algorithm.build(env)
+    for policy, stopped in ((None, False), (TensorDictSequential(parts.policy, StopWorldZero()), True)):
         torch.manual_seed(0)
         collector = episode_collector(parts, env, 10, 3, policy=policy)
         collector.env.set_seed(5, static_seed=True)

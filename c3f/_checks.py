@@ -1,4 +1,4 @@
-"""Argument checks shared by the meta-learning classes: each error names the argument, its value
+"""Argument checks shared by the library: each error names the argument, its value
 and what was expected."""
 
 from __future__ import annotations
