@@ -20,7 +20,15 @@ from tensordict import TensorDict
 
 from c3f.algorithms.dcg import DCG
 
-__all__ = ["RecordingDCG", "fake_dcg_batch", "params_equal", "reference_joint_q", "reference_max_plus"]
+__all__ = [
+    "RecordingDCG",
+    "fake_dcg_batch",
+    "fake_episodes",
+    "params_equal",
+    "reference_joint_q",
+    "reference_max_plus",
+    "stepwise_agent_outputs",
+]
 
 
 class RecordingDCG(DCG):
@@ -158,3 +166,89 @@ def reference_max_plus(
         best_value = torch.where(change, value, best_value)
         best_actions[change] = actions[change]
     return best_actions
+
+
+def fake_episodes(
+    batch: int,
+    time: int,
+    n_agents: int,
+    n_actions: int,
+    observation_size: int,
+    state_size: int,
+    *,
+    seed: int = 0,
+    pad_from: int | None = None,
+) -> TensorDict:
+    """``[batch, time]`` whole episodes as the trainer stores them, with random available actions.
+
+    Every sequence starts an episode; episode 0 terminates at its last step, the others are cut
+    there by the time limit (done, not terminated); action 0 is always available and the taken
+    actions are available ones; ``pad_from``: the steps from there on are padding (mask False).
+
+    Examples:
+        >>> td = fake_episodes(2, 4, n_agents=3, n_actions=5, observation_size=2, state_size=6, pad_from=3)
+        >>> td["collector", "mask"][0].tolist(), bool(td["agents", "action_mask"].gather(-1, td["agents", "action"].unsqueeze(-1)).all())
+        ([True, True, True, False], True)
+    """
+    g = torch.Generator().manual_seed(seed)
+    b, t, n, a = batch, time, n_agents, n_actions
+
+    def agents() -> TensorDict:
+        mask = torch.rand(b, t, n, a, generator=g) > 0.3
+        mask[..., 0] = True
+        obs = torch.randn(b, t, n, observation_size, generator=g)
+        return TensorDict({"observation": obs, "action_mask": mask}, [b, t, n])
+
+    now, nxt = agents(), agents()
+    now["action"] = torch.multinomial(now["action_mask"].float().view(-1, a), 1, generator=g).view(b, t, n)
+    done = torch.zeros(b, t, 1, dtype=torch.bool)
+    done[:, -1] = True
+    terminated = torch.zeros(b, t, 1, dtype=torch.bool)
+    terminated[0, -1] = True
+    is_init = torch.zeros(b, t, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    valid = torch.ones(b, t, dtype=torch.bool)
+    if pad_from is not None:
+        valid[:, pad_from:] = False
+    step = {"agents": nxt, "state": torch.randn(b, t, state_size, generator=g)}
+    step |= {"reward": torch.randn(b, t, 1, generator=g), "done": done, "terminated": terminated}
+    return TensorDict(
+        {
+            "agents": now,
+            "state": torch.randn(b, t, state_size, generator=g),
+            "is_init": is_init,
+            "collector": TensorDict({"mask": valid}, [b, t]),
+            "next": TensorDict(step, [b, t]),
+        },
+        [b, t],
+    )
+
+
+@torch.no_grad()
+def stepwise_agent_outputs(agents, td: TensorDict) -> dict[str, torch.Tensor]:
+    """A :class:`~c3f.modules.GRUAgentNetwork` run one acting step at a time over ``td`` ``[B, T]``
+    (one episode per row, from a zero state): ``q``, ``history`` at every step and ``next_q``,
+    ``next_history`` at every step's next observation (one GRU step further from ``history``).
+    An oracle for the sequence-mode losses, with the network's current parameters."""
+    from torchrl.modules import set_recurrent_mode
+
+    b, t, n = td["agents", "observation"].shape[:3]
+    out: dict[str, list] = {"q": [], "history": [], "next_q": [], "next_history": []}
+    h = torch.zeros(b, n, agents.encoder.hidden_size)
+    with set_recurrent_mode(False):
+        for step in range(t):
+            for prefix, source in (("", td), ("next_", td["next"])):
+                entry = TensorDict(
+                    {
+                        "agents": TensorDict(
+                            {"observation": source["agents", "observation"][:, step], "rnn_hidden": h}, [b, n]
+                        )
+                    },
+                    [b],
+                )
+                result = agents(entry)
+                out[prefix + "q"].append(result["agents", "action_value"])
+                out[prefix + "history"].append(result["agents", "history"])
+                if not prefix:
+                    h = result["agents", "history"]
+    return {k: torch.stack(v, 1) for k, v in out.items()}

@@ -1,14 +1,15 @@
 """The algorithms of c3f, as siblings: a config dataclass and a :class:`Algorithm` each.
 
 :data:`ALGORITHMS` names them; :func:`make_algorithm` builds one from its name and config fields.
-DCG is what C3F meta-learns; IQL, VDN and QMIX are the paper's value-based baselines (QMIX) and
-the usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
+DCG is what C3F meta-learns; QMIX and QTRAN are the paper's value-based baselines, IQL and VDN the
+usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
 """
 
 from c3f.algorithms.common import Algorithm, AlgorithmConfig, Components, QLearningAlgorithm, QLearningConfig
 from c3f.algorithms.dcg import DCG, DCGConfig
 from c3f.algorithms.iql import IQL, IQLConfig
 from c3f.algorithms.qmix import QMIX, QMIXConfig
+from c3f.algorithms.qtran import QTRAN, QTRANConfig
 from c3f.algorithms.vdn import VDN, VDNConfig
 
 __all__ = [
@@ -16,6 +17,7 @@ __all__ = [
     "DCG",
     "IQL",
     "QMIX",
+    "QTRAN",
     "VDN",
     "Algorithm",
     "AlgorithmConfig",
@@ -25,12 +27,13 @@ __all__ = [
     "QLearningAlgorithm",
     "QLearningConfig",
     "QMIXConfig",
+    "QTRANConfig",
     "VDNConfig",
     "make_algorithm",
 ]
 
 #: Every algorithm by its name.
-ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX)}
+ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN)}
 
 
 def make_algorithm(name: str, **config: object) -> Algorithm:
@@ -39,10 +42,10 @@ def make_algorithm(name: str, **config: object) -> Algorithm:
     Examples:
         >>> make_algorithm("qmix", hidden_size=32).config.hidden_size
         32
-        >>> make_algorithm("qtran")
+        >>> make_algorithm("updet")
         Traceback (most recent call last):
         ...
-        ValueError: name='qtran'; expected one of ['dcg', 'iql', 'vdn', 'qmix']
+        ValueError: name='updet'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran']
     """
     if name not in ALGORITHMS:
         raise ValueError(f"name={name!r}; expected one of {list(ALGORITHMS)}")

@@ -7,7 +7,7 @@ from c3f.modules.encoder import MultiAgentGRUEncoder
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency, edge_mask_from_positions
 from c3f.modules.heads import PayoffHead, StateValueHead, UtilityHead
 from c3f.modules.maxplus import brute_force_argmax, joint_q, max_plus
-from c3f.modules.mixers import QMixer, SumMixer
+from c3f.modules.mixers import QMixer, QTranJointNetwork, SumMixer
 from c3f.modules.network import DCGValueNetwork
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "MultiAgentGRUEncoder",
     "PayoffHead",
     "QMixer",
+    "QTranJointNetwork",
     "StateValueHead",
     "SumMixer",
     "UtilityHead",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["QMixer", "SumMixer"]
+__all__ = ["QMixer", "QTranJointNetwork", "SumMixer"]
 
 
 class SumMixer(nn.Module):
@@ -103,3 +103,73 @@ class QMixer(nn.Module):
         hidden = nn.functional.elu(agent_values.unsqueeze(-2) @ w_1 + b_1)  # [*B, 1, E]
         w_final = self.hyper_w_final(state).abs().unsqueeze(-1)  # [*B, E, 1]
         return (hidden @ w_final).squeeze(-1).squeeze(-1) + self.V(state).squeeze(-1)
+
+
+class QTranJointNetwork(nn.Module):
+    """QTRAN-base's joint networks (Son et al., 2019; pymarl's ``QTranBase``, ``qtran_paper``
+    architecture, ``network_size: small``): the joint action-value ``Q_jt(s, u)`` and the state
+    value ``V_jt(s)``.
+
+    ``Q_jt = MLP([s, sum_i enc([h_i, onehot(u_i)])])`` with ``enc`` a two-layer MLP applied to
+    every agent (summing makes it permutation invariant over agents), ``V_jt = MLP(s)``; both MLPs
+    have two hidden layers of ``embed_dim`` (pymarl: 64).
+
+    Args:
+        hidden_size: H, the agents' history size.
+        n_actions: A.
+        state_size: S.
+
+    Keyword Args:
+        embed_dim: the hidden width of ``Q_jt`` and ``V_jt``.
+
+    Examples:
+        >>> net = QTranJointNetwork(8, 4, 5)
+        >>> q, v = net(torch.randn(3, 5), torch.randn(3, 2, 8), torch.eye(4)[torch.randint(4, (3, 2))])
+        >>> q.shape, v.shape
+        (torch.Size([3]), torch.Size([3]))
+    """
+
+    def __init__(self, hidden_size: int, n_actions: int, state_size: int, *, embed_dim: int = 64) -> None:
+        super().__init__()
+        for name, value in (
+            ("hidden_size", hidden_size),
+            ("n_actions", n_actions),
+            ("state_size", state_size),
+            ("embed_dim", embed_dim),
+        ):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}={value!r}; expected an int >= 1")
+        self.hidden_size, self.n_actions, self.state_size = hidden_size, n_actions, state_size
+        encoding = hidden_size + n_actions
+
+        def mlp(inputs: int) -> nn.Sequential:
+            return nn.Sequential(
+                nn.Linear(inputs, embed_dim),
+                nn.ReLU(),
+                nn.Linear(embed_dim, embed_dim),
+                nn.ReLU(),
+                nn.Linear(embed_dim, 1),
+            )
+
+        self.action_encoding = nn.Sequential(
+            nn.Linear(encoding, encoding), nn.ReLU(), nn.Linear(encoding, encoding)
+        )
+        self.Q = mlp(state_size + encoding)
+        self.V = mlp(state_size)
+
+    def forward(
+        self, state: torch.Tensor, history: torch.Tensor, actions_onehot: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``state [*B, S]``, ``history [*B, N, H]``, ``actions_onehot [*B, N, A]`` ->
+        ``(Q_jt [*B], V_jt [*B])``."""
+        if state.shape[-1] != self.state_size:
+            raise ValueError(f"state has shape {tuple(state.shape)}; expected [..., {self.state_size}]")
+        if history.shape[-1] != self.hidden_size or actions_onehot.shape[-1] != self.n_actions:
+            raise ValueError(
+                f"history {tuple(history.shape)} / actions_onehot {tuple(actions_onehot.shape)}; expected "
+                f"[..., N, {self.hidden_size}] / [..., N, {self.n_actions}]"
+            )
+        state = state.to(history.dtype)
+        agents = self.action_encoding(torch.cat([history, actions_onehot.to(history.dtype)], dim=-1)).sum(-2)
+        q = self.Q(torch.cat([state, agents], dim=-1)).squeeze(-1)
+        return q, self.V(state).squeeze(-1)

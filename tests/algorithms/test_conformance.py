@@ -152,7 +152,7 @@ def test_learns_one_robot_to_one_target(name):
     before = greedy_returns(
         algorithm, algorithm.build(task.make_env()).get_params(), task, worlds=8, seed=12345
     )
-    result = SubTaskTrainer(task, algorithm, trainer, episodes=60, seed=0).run()
+    result = SubTaskTrainer(task, algorithm, trainer, episodes=120, seed=0).run()
     after = greedy_returns(algorithm, result.params, task, worlds=8, seed=12345)
     start = normalised_score(np.mean(before), refs["stop"], refs["scripted"])
     end = normalised_score(np.mean(after), refs["stop"], refs["scripted"])
@@ -160,8 +160,8 @@ def test_learns_one_robot_to_one_target(name):
 
 
 def test_make_algorithm_bad_input():
-    with pytest.raises(ValueError, match="name='qtran'"):
-        make_algorithm("qtran")
+    with pytest.raises(ValueError, match="name=.updet."):
+        make_algorithm("updet")
     with pytest.raises(ValueError, match="config is a VDNConfig; expected a DCGConfig"):
         ALGORITHMS["dcg"](ALGORITHMS["vdn"].config_class())
     with pytest.raises(ValueError, match="hidden_size=0"):

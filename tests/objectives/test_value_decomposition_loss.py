@@ -5,63 +5,19 @@ mixers are computed by hand, the TD target by the textbook formula."""
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import SoftUpdate
 
 from c3f.modules.agents import GRUAgentNetwork
 from c3f.modules.mixers import QMixer, SumMixer
 from c3f.objectives import ValueDecompositionLoss, ValueDecompositionNetwork
+from c3f.testing import fake_episodes, stepwise_agent_outputs
 
 B, T, N, F, A, S = 3, 5, 3, 4, 4, 6
 GAMMA = 0.9
 
 
 def episodes(seed: int = 0, pad_from: int | None = None) -> TensorDict:
-    """[B, T] episodes with random observations, state, rewards and available actions; episode 0
-    terminates at its last step, the others are cut by the time limit. ``pad_from``: steps from
-    there on are padding (mask False)."""
-    g = torch.Generator().manual_seed(seed)
-
-    def agents():
-        mask = torch.rand(B, T, N, A, generator=g) > 0.3
-        mask[..., 0] = True  # one action always available
-        return TensorDict(
-            {"observation": torch.randn(B, T, N, F, generator=g), "action_mask": mask}, [B, T, N]
-        )
-
-    now, nxt = agents(), agents()
-    action = torch.stack(
-        [torch.multinomial(m.float().view(-1, A), 1, generator=g).view(B, T, N) for m in [now["action_mask"]]]
-    )[0]
-    now["action"] = action
-    done = torch.zeros(B, T, 1, dtype=torch.bool)
-    done[:, -1] = True
-    terminated = torch.zeros(B, T, 1, dtype=torch.bool)
-    terminated[0, -1] = True
-    is_init = torch.zeros(B, T, 1, dtype=torch.bool)
-    is_init[:, 0] = True
-    mask = torch.ones(B, T, dtype=torch.bool)
-    if pad_from is not None:
-        mask[:, pad_from:] = False
-    return TensorDict(
-        {
-            "agents": now,
-            "state": torch.randn(B, T, S, generator=g),
-            "is_init": is_init,
-            "collector": TensorDict({"mask": mask}, [B, T]),
-            "next": TensorDict(
-                {
-                    "agents": nxt,
-                    "state": torch.randn(B, T, S, generator=g),
-                    "reward": torch.randn(B, T, 1, generator=g),
-                    "done": done,
-                    "terminated": terminated,
-                },
-                [B, T],
-            ),
-        },
-        [B, T],
-    )
+    return fake_episodes(B, T, N, A, F, S, seed=seed, pad_from=pad_from)
 
 
 def make_loss(mixer: str, seed: int = 0) -> ValueDecompositionLoss:
@@ -80,32 +36,9 @@ def make_loss(mixer: str, seed: int = 0) -> ValueDecompositionLoss:
 
 def stepwise_q(loss: ValueDecompositionLoss, td: TensorDict, params) -> tuple[torch.Tensor, torch.Tensor]:
     """Q_t [B, T, N, A] and Q at the next observation [B, T, N, A], one acting step at a time."""
-    agents = loss.value_network.agents
-    q_now, q_next = [], []
-    with params.to_module(loss.value_network), torch.no_grad(), set_recurrent_mode(False):
-        h = torch.zeros(B, N, 8)
-        for t in range(T):
-            step = TensorDict(
-                {
-                    "agents": TensorDict(
-                        {"observation": td["agents", "observation"][:, t], "rnn_hidden": h}, [B, N]
-                    )
-                },
-                [B],
-            )
-            out = agents(step)
-            h = out["next", "agents", "rnn_hidden"]
-            q_now.append(out["agents", "action_value"])
-            nxt = TensorDict(
-                {
-                    "agents": TensorDict(
-                        {"observation": td["next", "agents", "observation"][:, t], "rnn_hidden": h}, [B, N]
-                    )
-                },
-                [B],
-            )
-            q_next.append(agents(nxt)["agents", "action_value"])
-    return torch.stack(q_now, 1), torch.stack(q_next, 1)
+    with params.to_module(loss.value_network):
+        out = stepwise_agent_outputs(loss.value_network.agents, td)
+    return out["q"], out["next_q"]
 
 
 def oracle(loss: ValueDecompositionLoss, td: TensorDict, mixer: str) -> torch.Tensor:
