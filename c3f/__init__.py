@@ -6,8 +6,8 @@ mixers, actors), :mod:`c3f.objectives` (the DCG and value-decomposition losses),
 trainer and the C3F meta-learner) and :mod:`c3f.envs` (env families and their task registry).
 """
 
-from c3f import algorithms, envs, meta, modules, objectives
+from c3f import algorithms, envs, meta, modules, objectives, protocols
 
 __version__ = "0.1.0"
 
-__all__ = ["algorithms", "envs", "meta", "modules", "objectives"]
+__all__ = ["algorithms", "envs", "meta", "modules", "objectives", "protocols"]

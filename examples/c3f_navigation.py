@@ -259,10 +259,10 @@ def _summary(train_results, test: dict) -> dict:
     times = [m["time_s"] for r in train_results for m in r.episode_metrics]
     return {
         "act": float(np.mean(times)),
-        "returns": list(test["episode_returns"]),
-        "eval_at": list(test["eval_at"]),
-        "eval_returns": list(test["eval_returns"]),
-        "eval_params": list(test["eval_params"]),
+        "returns": list(test.episode_returns),
+        "eval_at": list(test.eval_at),
+        "eval_returns": list(test.eval_returns),
+        "eval_params": list(test.eval_params),
     }
 
 
@@ -277,7 +277,7 @@ def run_seed(cfg: Config, seed: int) -> dict[str, dict]:
     refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
     return {
         "C3F": _summary(result.train_results, result.meta_test),
-        "DCG-transfer": _summary(transfer["train_results"], transfer["test"]),
+        "DCG-transfer": _summary(transfer.train_results, transfer.test),
         "references": {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")},
         # the untrained network (the meta-training runs' common init) on the same worlds
         "init_return": float(np.mean(learner.evaluate(learner.initial_params()))),

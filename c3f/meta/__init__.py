@@ -9,7 +9,7 @@ sub-task (:class:`SubTaskTrainer`, with resumable checkpoints) of an algorithm o
 meta-testing (and the sequential-transfer baseline) over a task sequence.
 """
 
-from c3f.meta.learner import MetaLearner, MetaResult
+from c3f.meta.learner import FineTuneResult, MetaLearner, MetaResult, TransferResult
 from c3f.meta.maml import (
     MetaMode,
     MetaRates,
@@ -31,7 +31,9 @@ from c3f.meta.training import (
 )
 
 __all__ = [
+    "FineTuneResult",
     "RunResult",
+    "TransferResult",
     "SubTaskTrainer",
     "TrainerConfig",
     "episode_collector",

@@ -23,7 +23,7 @@ Examples:
     ...                       rates=MetaRates(alpha=0.1, beta=1.0), meta_train_episodes=3,
     ...                       meta_test_episodes=2, eval_every=1, eval_episodes=1, seed=0)
     >>> result = learner.run()
-    >>> len(result.train_results), result.meta_test["eval_at"]
+    >>> len(result.train_results), result.meta_test.eval_at
     (1, [0, 1, 2])
 """
 
@@ -57,10 +57,10 @@ from c3f.meta.training import (
     episode_seed,
 )
 
-__all__ = ["MetaLearner", "MetaResult"]
+__all__ = ["FineTuneResult", "MetaLearner", "MetaResult", "TransferResult"]
 
 # Phase ids for the derived seeds: distinct streams for every phase and task.
-_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT, _INIT = range(7)
+_META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT, _INIT, _SCRATCH = range(8)
 
 
 def _optional_positive(name: str, value: Any) -> int | None:
@@ -114,18 +114,54 @@ def _mean_params(params: Sequence[TensorDictBase]) -> TensorDict:
 
 
 @dataclass
+class FineTuneResult:
+    """The outcome of fine-tuning on the meta-testing task (:meth:`MetaLearner.fine_tune`).
+
+    Attributes:
+        params: the final parameters.
+        episode_returns: the undiscounted return of every fine-tuning episode (epsilon-greedy).
+        episode_metrics: per episode, as :attr:`~c3f.meta.RunResult.episode_metrics`.
+        eval_at: the episode counts at which the greedy policy was evaluated (0: the start).
+        eval_returns: the mean greedy return there.
+        eval_returns_all: every greedy return there (one per evaluation episode).
+        eval_params: the parameters evaluated there (e.g. to draw the policy after episode 50).
+    """
+
+    params: TensorDict
+    episode_returns: list[float]
+    episode_metrics: list[dict[str, float]]
+    eval_at: list[int]
+    eval_returns: list[float]
+    eval_returns_all: list[list[float]]
+    eval_params: list[TensorDict]
+
+
+@dataclass
 class MetaResult:
     """The outcome of :meth:`MetaLearner.run`.
 
     Attributes:
         meta_params: the meta policy ``theta_m`` after the meta-update.
         train_results: the :class:`~c3f.meta.RunResult` of every meta-training sub-task.
-        meta_test: what :meth:`MetaLearner.meta_test` returned.
+        meta_test: the fine-tuning of ``theta_m`` on the meta-testing task.
     """
 
     meta_params: TensorDict
     train_results: list[RunResult]
-    meta_test: dict[str, Any]
+    meta_test: FineTuneResult
+
+
+@dataclass
+class TransferResult:
+    """The outcome of :meth:`MetaLearner.sequential_transfer`.
+
+    Attributes:
+        train_results: the runs on the meta-training tasks, in turn (each starts from the last).
+        test: the fine-tuning of the last run's parameters on the meta-testing task.
+    """
+
+    train_results: list[RunResult]
+    test: FineTuneResult
 
 
 class MetaLearner:
@@ -381,20 +417,22 @@ class MetaLearner:
             return result
 
     # -- phase 1 ----------------------------------------------------------------------------------
-    def initial_params(self) -> TensorDict:
-        """``theta_0``, the random init every meta-training run starts from (fixed by the seed)."""
-        with _seeded(derive_seed(self.seed, _INIT)):
+    def initial_params(self, scratch: bool = False) -> TensorDict:
+        """``theta_0``, the random init every meta-training run starts from (fixed by the seed);
+        with ``scratch``, another random init of the same seed (a from-scratch run's start)."""
+        with _seeded(derive_seed(self.seed, _SCRATCH if scratch else _INIT)):
             env = _make_env(self.train_tasks[0])
             params = self.algorithm.build(env).get_params()
             env.close()
         return params
 
-    def meta_train(self) -> list[RunResult]:
+    def meta_train(self, joint: bool | None = None) -> list[RunResult]:
         """The sub-task policies: one independent run of ``meta_train_episodes`` per
         meta-training sub-task from :meth:`initial_params` (in ``workers`` processes if more than
-        one); for ``multitask`` one joint run on all of them (a one-element list)."""
+        one); for ``joint`` (default: ``mode == "multitask"``) one joint run on all of them (a
+        one-element list). Reruns with the same ``workdir`` load the finished runs."""
         init = self.initial_params()
-        if self.mode is MetaMode.MULTITASK:
+        if self.mode is MetaMode.MULTITASK if joint is None else joint:
             tasks = list(self.train_tasks)
             kwargs = self._trainer_kwargs(
                 tasks,
@@ -440,8 +478,10 @@ class MetaLearner:
                 bar.update(1)
 
     # -- phase 2 ----------------------------------------------------------------------------------
-    def meta_update(self, results: Sequence[RunResult]) -> TensorDict:
-        """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps."""
+    def meta_update(self, results: Sequence[RunResult], mode: MetaMode | str | None = None) -> TensorDict:
+        """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps of
+        ``mode`` (default: the learner's)."""
+        mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
         task_params = [r.params for r in results]
@@ -454,14 +494,14 @@ class MetaLearner:
         n_query = self.query_batch_episodes or self.trainer.batch_episodes
         with (
             _seeded(derive_seed(self.seed, _META_UPDATE, 1)),
-            self._bar(f"meta-update ({self.mode.value})", self.meta_updates) as bar,
+            self._bar(f"meta-update ({mode.value})", self.meta_updates) as bar,
         ):
             for _ in range(self.meta_updates):
                 tasks = None
-                if self.mode.uses_meta_gradient:
+                if mode.uses_meta_gradient:
                     tasks = [self._support_query(r, i, n_support, n_query) for i, r in enumerate(results)]
                 theta = meta_step(
-                    self.mode,
+                    mode,
                     theta,
                     rates,
                     groups,
@@ -516,7 +556,10 @@ class MetaLearner:
             env.close()
         return returns
 
-    def _fine_tune(self, init: TensorDictBase, name: str) -> dict[str, Any]:
+    def fine_tune(self, init: TensorDictBase, name: str) -> FineTuneResult:
+        """Fine-tunes ``init`` on the test task with ``fine_tune_algorithm`` (checkpoints
+        ``<name>.pt`` and ``<name>_evals.pt``; the same seed for every protocol), evaluating the
+        greedy policy before the first episode and every ``eval_every`` episodes."""
         seed = derive_seed(self.seed, _TEST)  # the same for C3F and the transfer baseline
         stops = list(range(self.eval_every, self.meta_test_episodes, self.eval_every))
         stops.append(self.meta_test_episodes)
@@ -554,15 +597,15 @@ class MetaLearner:
         eval_at, eval_returns = list(evals["eval_at"]), [list(r) for r in evals["eval_returns_all"]]
         self._log_run(name, "", result)
         self._log(name, "eval_return", [float(np.mean(r)) for r in eval_returns], eval_at)
-        return {
-            "params": result.params,
-            "episode_returns": result.episode_returns,
-            "episode_metrics": result.episode_metrics,
-            "eval_at": eval_at,
-            "eval_returns": [float(np.mean(r)) for r in eval_returns],
-            "eval_returns_all": eval_returns,
-            "eval_params": [TensorDict(p) for p in evals["eval_params"]],
-        }
+        return FineTuneResult(
+            params=result.params,
+            episode_returns=result.episode_returns,
+            episode_metrics=result.episode_metrics,
+            eval_at=eval_at,
+            eval_returns=[float(np.mean(r)) for r in eval_returns],
+            eval_returns_all=eval_returns,
+            eval_params=[TensorDict(p) for p in evals["eval_params"]],
+        )
 
     def _record_eval(self, evals: dict, episode: int, params: TensorDictBase, path: Path) -> None:
         """Evaluates ``params`` after ``episode`` fine-tuning episodes and saves all evaluations."""
@@ -571,21 +614,16 @@ class MetaLearner:
         evals["eval_params"].append(params.detach().clone().to_dict())
         atomic_save(evals, path)
 
-    def meta_test(self, meta_params: TensorDictBase) -> dict[str, Any]:
+    def meta_test(self, meta_params: TensorDictBase) -> FineTuneResult:
         """Fine-tunes ``meta_params`` on the test task for ``meta_test_episodes``.
 
         Returns:
-            ``{"params", "episode_returns", "episode_metrics", "eval_at", "eval_returns",
-            "eval_returns_all", "eval_params"}``: the final parameters, the per-episode training
-            returns and metrics, the episode counts at which the greedy policy was evaluated
-            (0 = ``meta_params`` before fine-tuning), the mean greedy return there, every greedy
-            return, and the parameters evaluated there (e.g. to draw the policy after the 50th
-            episode).
+            The :class:`FineTuneResult` (``eval_at[0] == 0``: ``meta_params`` before fine-tuning).
         """
-        return self._fine_tune(meta_params, "meta_test")
+        return self.fine_tune(meta_params, "meta_test")
 
     # -- baseline and the whole protocol ----------------------------------------------------------
-    def sequential_transfer(self) -> dict[str, Any]:
+    def sequential_transfer(self) -> TransferResult:
         """The baseline: the algorithm trained on the meta-training tasks in turn (each run's final
         parameters initialise the next), then fine-tuned on the test task like :meth:`meta_test`.
 
@@ -593,7 +631,7 @@ class MetaLearner:
         plain DCG run does; the fine-tuning uses the same seed and ``fine_tune_algorithm`` as C3F's.
 
         Returns:
-            ``{"train_results": [RunResult, ...], "test": <meta_test-like dict>}``.
+            The :class:`TransferResult`.
         """
         self._start_wandb("transfer")
         try:
@@ -610,7 +648,7 @@ class MetaLearner:
                 self._log_run("transfer_train", f"task{i}/", result)
                 results.append(result)
                 init = result.params
-            return {"train_results": results, "test": self._fine_tune(init, "transfer_test")}
+            return TransferResult(results, self.fine_tune(init, "transfer_test"))
         finally:
             self._finish_wandb()
 

@@ -72,12 +72,12 @@ def test_same_seed_same_meta_params_and_meta_test(mode):
     a = _learner(_matrix2(), mode=mode).run()
     b = _learner(_matrix2(), mode=mode).run()
     assert _equal(a.meta_params, b.meta_params)
-    assert a.meta_test["episode_returns"] == b.meta_test["episode_returns"]
-    assert a.meta_test["eval_returns_all"] == b.meta_test["eval_returns_all"]
-    assert _equal(a.meta_test["params"], b.meta_test["params"])
+    assert a.meta_test.episode_returns == b.meta_test.episode_returns
+    assert a.meta_test.eval_returns_all == b.meta_test.eval_returns_all
+    assert _equal(a.meta_test.params, b.meta_test.params)
     assert len(a.train_results) == (1 if mode == "multitask" else 2)
-    assert len(a.meta_test["episode_returns"]) == 4
-    assert a.meta_test["eval_at"] == [0, 2, 4]
+    assert len(a.meta_test.episode_returns) == 4
+    assert a.meta_test.eval_at == [0, 2, 4]
 
 
 def test_sub_task_runs_are_independent_seeded_by_index_and_start_from_one_init():
@@ -191,8 +191,8 @@ def test_meta_test_loads_the_meta_params():
     learner = _learner(meta_test_episodes=1, eval_every=1)  # 1 episode < batch_episodes: no learning
     meta = learner.meta_update(learner.meta_train())
     out = learner.meta_test(meta)
-    assert _equal(out["params"], meta)
-    assert out["eval_returns_all"][0] == out["eval_returns_all"][1] == learner.evaluate(meta)
+    assert _equal(out.params, meta)
+    assert out.eval_returns_all[0] == out.eval_returns_all[1] == learner.evaluate(meta)
 
 
 @pytest.mark.parametrize("use_workdir", [True, False])
@@ -200,7 +200,7 @@ def test_chunked_fine_tune_equals_one_uninterrupted_run(tmp_path, use_workdir):
     learner = _learner(meta_test_episodes=7, eval_every=2, workdir=tmp_path if use_workdir else None)
     meta = learner.meta_update(learner.meta_train())
     out = learner.meta_test(meta)
-    assert out["eval_at"] == [0, 2, 4, 6, 7]
+    assert out.eval_at == [0, 2, 4, 6, 7]
     whole = SubTaskTrainer(
         learner.test_task,
         learner.algorithm,
@@ -209,8 +209,8 @@ def test_chunked_fine_tune_equals_one_uninterrupted_run(tmp_path, use_workdir):
         seed=derive_seed(3, 2),
         init_params=meta,
     ).run()
-    assert _equal(out["params"], whole.params)
-    assert out["episode_returns"] == whole.episode_returns
+    assert _equal(out.params, whole.params)
+    assert out.episode_returns == whole.episode_returns
 
 
 def test_evaluation_is_greedy_repeatable_and_leaves_the_rng_alone():
@@ -229,14 +229,14 @@ def test_fine_tune_algorithm_drives_the_meta_test_of_both_protocols():
     assert learner.fine_tune_algorithm is fine
     meta = learner.meta_update(learner.meta_train())
     out = learner.meta_test(meta)
-    assert out["episode_metrics"][0]["epsilon"] == 0.25  # not the training runs' 1.0
+    assert out.episode_metrics[0]["epsilon"] == 0.25  # not the training runs' 1.0
     tuned = SubTaskTrainer(
         learner.test_task, fine, learner.trainer, episodes=4, seed=derive_seed(3, 2), init_params=meta
     ).run()
-    assert _equal(out["params"], tuned.params)
+    assert _equal(out.params, tuned.params)
     transfer = learner.sequential_transfer()
-    assert transfer["train_results"][0].episode_metrics[0]["epsilon"] == 1.0
-    assert transfer["test"]["episode_metrics"][0]["epsilon"] == 0.25
+    assert transfer.train_results[0].episode_metrics[0]["epsilon"] == 1.0
+    assert transfer.test.episode_metrics[0]["epsilon"] == 0.25
     default = _learner()
     assert default.fine_tune_algorithm is default.algorithm
 
@@ -264,9 +264,9 @@ def test_meta_test_keeps_the_evaluated_parameters():
     learner = _learner(meta_test_episodes=5, eval_every=2)
     meta = learner.meta_update(learner.meta_train())
     out = learner.meta_test(meta)
-    assert out["eval_at"] == [0, 2, 4, 5] and len(out["eval_params"]) == 4
-    assert _equal(out["eval_params"][0], meta) and _equal(out["eval_params"][-1], out["params"])
-    for params, returns in zip(out["eval_params"], out["eval_returns_all"], strict=True):
+    assert out.eval_at == [0, 2, 4, 5] and len(out.eval_params) == 4
+    assert _equal(out.eval_params[0], meta) and _equal(out.eval_params[-1], out.params)
+    for params, returns in zip(out.eval_params, out.eval_returns_all, strict=True):
         assert learner.evaluate(params) == returns
     after_two = SubTaskTrainer(
         learner.test_task,
@@ -276,7 +276,7 @@ def test_meta_test_keeps_the_evaluated_parameters():
         seed=derive_seed(3, 2),
         init_params=meta,
     ).run()
-    assert _equal(out["eval_params"][1], after_two.params)
+    assert _equal(out.eval_params[1], after_two.params)
 
 
 def test_progress_bars_name_every_phase(capsys):
@@ -318,7 +318,7 @@ def test_navigation_sequence_runs_and_logs_csv(tmp_path):
         trainer=_trainer(buffer_episodes=4, batch_episodes=1),
     )
     result = learner.run()
-    assert len(result.meta_test["episode_returns"]) == 2
+    assert len(result.meta_test.episode_returns) == 2
     logs = list((tmp_path / "logs").rglob("*.csv"))
     assert any("meta_test" in str(p) for p in logs) and any("meta_train" in str(p) for p in logs)
     assert (tmp_path / "checkpoints" / "meta_train_1.pt").exists()
@@ -347,21 +347,21 @@ def test_skirmish_sequence_runs_through_the_same_protocol():
         trainer=_trainer(batch_episodes=1, buffer_episodes=4),
     )
     result = learner.run()
-    assert len(result.train_results) == 2 and len(result.meta_test["episode_returns"]) == 2
-    assert all(m["length"] <= 8 for m in result.meta_test["episode_metrics"])
-    assert not _equal(result.meta_test["params"], result.meta_params)  # fine-tuning trained
+    assert len(result.train_results) == 2 and len(result.meta_test.episode_returns) == 2
+    assert all(m["length"] <= 8 for m in result.meta_test.episode_metrics)
+    assert not _equal(result.meta_test.params, result.meta_params)  # fine-tuning trained
 
 
 def test_rerun_with_workdir_resumes_to_the_same_result(tmp_path):
     first = _learner(workdir=tmp_path).run()
     again = _learner(workdir=tmp_path).run()  # every phase loads its finished checkpoint
     assert _equal(first.meta_params, again.meta_params)
-    assert first.meta_test["episode_returns"] == again.meta_test["episode_returns"]
+    assert first.meta_test.episode_returns == again.meta_test.episode_returns
     # the evaluations of the rerun are the first run's, not re-evaluations of the final parameters
-    assert first.meta_test["eval_returns_all"] == again.meta_test["eval_returns_all"]
-    for a, b in zip(first.meta_test["eval_params"], again.meta_test["eval_params"], strict=True):
+    assert first.meta_test.eval_returns_all == again.meta_test.eval_returns_all
+    for a, b in zip(first.meta_test.eval_params, again.meta_test.eval_params, strict=True):
         assert _equal(a, b)
-    assert not _equal(again.meta_test["eval_params"][1], again.meta_test["params"])
+    assert not _equal(again.meta_test.eval_params[1], again.meta_test.params)
 
 
 def test_a_checkpoint_past_the_requested_episodes_is_refused(tmp_path):
@@ -376,7 +376,7 @@ def test_a_checkpoint_past_the_requested_episodes_is_refused(tmp_path):
 def test_sequential_transfer_chains_the_runs():
     learner = _learner(_matrix2())
     out = learner.sequential_transfer()
-    first, second = out["train_results"]
+    first, second = out.train_results
     chained = SubTaskTrainer(
         learner.train_tasks[1],
         learner.algorithm,
@@ -394,8 +394,8 @@ def test_sequential_transfer_chains_the_runs():
         seed=derive_seed(3, 2),
         init_params=second.params,
     ).run()
-    assert _equal(out["test"]["params"], tuned.params)
-    assert out["test"]["eval_at"] == [0, 2, 4]
+    assert _equal(out.test.params, tuned.params)
+    assert out.test.eval_at == [0, 2, 4]
 
 
 # -- validation -------------------------------------------------------------------------------------

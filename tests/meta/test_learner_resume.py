@@ -43,11 +43,11 @@ _SCRIPT = textwrap.dedent(
                           rates=MetaRates(alpha=0.1, beta=0.05), seed=7, workdir=workdir, checkpoint_every=2,
                           **{settings!r})
     result = learner.run()
-    torch.save({{"params": result.meta_test["params"].to_dict(),
-                 "returns": result.meta_test["episode_returns"],
-                 "eval_at": result.meta_test["eval_at"],
-                 "eval_returns": result.meta_test["eval_returns_all"],
-                 "eval_params": [p.to_dict() for p in result.meta_test["eval_params"]]}}, out)
+    torch.save({{"params": result.meta_test.params.to_dict(),
+                 "returns": result.meta_test.episode_returns,
+                 "eval_at": result.meta_test.eval_at,
+                 "eval_returns": result.meta_test.eval_returns_all,
+                 "eval_params": [p.to_dict() for p in result.meta_test.eval_params]}}, out)
     """
 ).format(tiny=TINY, trainer=TINY_TRAINER, settings=SETTINGS)
 
@@ -106,10 +106,10 @@ def test_killed_meta_learner_resumes_bit_identical(tmp_path, kill_when, finished
         **SETTINGS,
     )
     full = learner.run().meta_test
-    assert _equal(TensorDict(resumed["params"]), full["params"])
-    assert resumed["returns"] == full["episode_returns"]
+    assert _equal(TensorDict(resumed["params"]), full.params)
+    assert resumed["returns"] == full.episode_returns
     # The greedy evaluations are those of the parameters after 0, 4 and 8 episodes, not of later ones.
-    assert resumed["eval_at"] == full["eval_at"] == [0, 4, 8]
-    assert resumed["eval_returns"] == full["eval_returns_all"]
-    for saved, expected in zip(resumed["eval_params"], full["eval_params"], strict=True):
+    assert resumed["eval_at"] == full.eval_at == [0, 4, 8]
+    assert resumed["eval_returns"] == full.eval_returns_all
+    for saved, expected in zip(resumed["eval_params"], full.eval_params, strict=True):
         assert _equal(TensorDict(saved), expected)

@@ -1,0 +1,60 @@
+"""What a protocol is: phases of the meta-learner composed into one comparison arm of Table I.
+
+The phases are :class:`~c3f.meta.MetaLearner`'s (train on a sub-task, meta-train, meta-update,
+fine-tune and evaluate on the meta-testing task); a protocol says which of them run, in which
+order, from which parameters, and returns a typed :class:`ProtocolResult`. Every protocol
+fine-tunes with the learner's ``fine_tune_algorithm`` and fine-tuning seed, on the same
+evaluation worlds, so their curves compare one start against another and nothing else. Adding a
+protocol is one new file and one registry entry.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import ClassVar
+
+from tensordict import TensorDict
+
+from c3f.meta.learner import FineTuneResult, MetaLearner
+from c3f.meta.training import RunResult
+
+__all__ = ["Protocol", "ProtocolResult"]
+
+
+@dataclass
+class ProtocolResult:
+    """What a protocol produced.
+
+    Attributes:
+        protocol: the protocol's label (e.g. ``"c3f-maml"``, ``"transfer"``).
+        train_results: the training runs before fine-tuning (meta-training sub-tasks, the
+            transfer chain, the joint run; empty from scratch).
+        start_params: the parameters fine-tuning starts from.
+        test: the fine-tuning and its greedy evaluations on the meta-testing task.
+    """
+
+    protocol: str
+    train_results: list[RunResult]
+    start_params: TensorDict
+    test: FineTuneResult
+
+
+class Protocol(abc.ABC):
+    """Base of every protocol: :meth:`run` on a :class:`~c3f.meta.MetaLearner` (which holds the
+    task sequence, the algorithm, the budgets, the seed and the checkpoint directory)."""
+
+    #: The registry name.
+    name: ClassVar[str]
+
+    @property
+    def label(self) -> str:
+        """The name of this configuration of the protocol (its result's ``protocol``)."""
+        return self.name
+
+    @abc.abstractmethod
+    def run(self, learner: MetaLearner) -> ProtocolResult:
+        """Runs the protocol (resuming what ``learner.workdir`` holds)."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"

@@ -1,0 +1,19 @@
+"""From scratch: the algorithm trained on the meta-testing task alone, from a random init, for the
+fine-tuning budget (what the others' prior training is worth)."""
+
+from __future__ import annotations
+
+from c3f.meta.learner import MetaLearner
+from c3f.protocols.common import Protocol, ProtocolResult
+
+__all__ = ["FromScratch"]
+
+
+class FromScratch(Protocol):
+    """A random init of the learner's seed (not the meta-training runs' common init), fine-tuned."""
+
+    name = "scratch"
+
+    def run(self, learner: MetaLearner) -> ProtocolResult:
+        start = learner.initial_params(scratch=True)
+        return ProtocolResult(self.label, [], start, learner.fine_tune(start, "scratch_test"))
