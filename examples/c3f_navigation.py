@@ -1,49 +1,62 @@
-"""C3F vs DCG-transfer on a multi-robot navigation task sequence (paper Table I, lower part; Fig. 4).
+"""Table I (lower part) and Fig. 4 of the paper: C3F against the baselines on the navigation task sequences.
 
-For every seed, two methods get the same budgets on one navigation task sequence (three meta-training
-sub-tasks, one meta-testing sub-task, ``c3f.envs.task_sequence("navigation", k)``):
+For every sequence (``--sequences``), every seed and every method (``--methods``), one arm of the
+comparison on ``c3f.envs.task_sequence("navigation", k)`` (three meta-training sub-tasks, one
+meta-testing sub-task). A method is an algorithm of ``c3f.algorithms`` trained by a protocol of
+``c3f.protocols`` (:data:`METHODS`):
 
-* **C3F** (``MetaLearner.run``): one independent DCG run per meta-training sub-task, the meta-update
-  (``--mode maml`` by default; ``fomaml``, ``reptile`` or ``multitask``), then fine-tuning of the meta
-  policy on the meta-testing sub-task;
-* **DCG-transfer** (``MetaLearner.sequential_transfer``): DCG trained on the meta-training sub-tasks in
-  turn, each run initialising the next, then the same fine-tuning.
+* ``C3F`` (DCG, meta-learning: one run per meta-training sub-task, the MAML meta-update, fine-tuning of
+  the meta policy on the meta-testing sub-task) and its ablations ``C3F-FOMAML``, ``C3F-Reptile``,
+  ``DCG-multitask`` (one network on all sub-tasks, no meta-update) and ``DCG-scratch`` (the meta-testing
+  sub-task alone, from a random init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;
+* the paper's baselines by sequential transfer (each meta-training sub-task in turn, each run
+  initialising the next, then the same fine-tuning): ``DCG-transfer``, ``QMIX-transfer``,
+  ``QTRAN-transfer``, and ``VDN-transfer``, ``IQL-transfer``.
 
-Both fine-tune with the same settings and seed: epsilon restarts at ``--fine-tune-eps-start`` (0.3), not
-at 1, so the meta-test returns measure the transferred policy rather than a fresh round of exploration.
+The methods of one algorithm share its runs (one ``MetaLearner`` per sequence, algorithm and seed):
+C3F and its FOMAML / Reptile ablations meta-update the same meta-training runs. Every method
+fine-tunes with the same settings and seed: epsilon restarts at ``--fine-tune-eps-start`` (0.3), not
+at 1, so the meta-test returns measure the start each protocol gives rather than a fresh round of
+exploration.
 
 Outputs, under ``--outdir``:
 
-* ``table.md`` / ``table.csv``: per method, ACT(s) = mean wall time per meta-training episode (the
-  ``time_s`` of every episode's collection + learning), the meta-test training return (epsilon-greedy)
-  at three meta-test episodes -- the 50th / 100th / 150th of the paper's 150, or for shorter budgets the
-  episodes closest to 1/3, 2/3 and 3/3 of ``--meta-test-episodes`` (the columns carry the actual
-  numbers) -- and the greedy return after those episodes (the periodic evaluation closest to them).
-  Brackets are 95 % percentile-bootstrap confidence intervals over seeds (10k resamples, numpy
-  ``Generator`` with a fixed seed); with one seed every resample is that seed, so the interval collapses
+* ``table.md`` / ``table.csv``: one row per sequence and method: ACT(s) = mean wall time per
+  training episode before the meta-test (the ``time_s`` of every episode's collection + learning;
+  ``n/a`` from scratch), the meta-test training return (epsilon-greedy) at three meta-test episodes
+  -- the 50th / 100th / 150th of the paper's 150, or for shorter budgets the episodes closest to 1/3,
+  2/3 and 3/3 of ``--meta-test-episodes`` (the columns carry the actual numbers) --, the greedy return
+  after those episodes (the periodic evaluation closest to them) and its normalised score (0 = the
+  robots stand still, 1 = the scripted heuristic, on the same worlds), with the interquartile mean
+  (IQM) over seeds of the normalised scores. Brackets are 95 % percentile-bootstrap confidence
+  intervals over seeds (numpy ``Generator`` with a fixed seed); with one seed the interval collapses
   to the point.
-* ``learning_curve.png``: the meta-test training return per episode, mean over seeds with the
-  bootstrap band, one line per method.
-* ``trajectories.png``: Fig. 4: a greedy rollout on the meta-testing sub-task of the C3F policy of the
-  first seed after the first reported meta-test episode (the 50th with ``--paper``).
-* ``runs/<config hash>/<method>/seed<k>/``: the MetaLearner's CSV logs (and wandb files with
+* ``learning_curve_seq<k>.png``: the meta-test training return per episode and the greedy normalised
+  score per evaluation, mean over seeds with the bootstrap band, one line per method.
+* ``trajectories_seq<k>.png``: Fig. 4, one panel per method: a greedy rollout on the meta-testing
+  sub-task of the first seed's policy after the first reported meta-test episode (the 50th with
+  ``--paper``), on the same world.
+* ``runs/<config hash>/seq<k>/<algorithm>/seed<s>/``: the MetaLearner's CSV logs (and wandb files with
   ``--wandb``) and checkpoints. A rerun with the same settings resumes (finished runs are loaded, not
-  retrained; a killed run continues from its last checkpoint); changed settings get a fresh folder.
+  retrained; a killed run continues from its last checkpoint); changed settings get a fresh folder,
+  while adding methods, sequences or seeds reuses what is there.
 
-The default is a QUICK configuration (3 seeds, 30 meta-train episodes per sub-task, 30 meta-test
-episodes, hidden 16, episodes cut to 20 steps, a short epsilon schedule): about a minute on 2 CPU
-cores, a smoke test of the whole protocol, not a result. ``--paper`` switches to the paper scale: 200
-meta-training episodes per sub-task, 150 meta-test episodes, GRU hidden size 64, the tasks' own
-100-step episodes, batches of 32 episodes, 30 seeds (0..29) -- CPU hours; ``--jobs 2`` runs two seeds at
-a time. Flags given besides ``--paper`` override its values.
+The default is a QUICK configuration (sequence 1, C3F and DCG-transfer, 3 seeds, 30 meta-train
+episodes per sub-task, 30 meta-test episodes, hidden 16, episodes cut to 20 steps, a short epsilon
+schedule): about a minute on 2 CPU cores, a smoke test of the whole protocol, not a result.
+``--paper`` switches to the paper scale: 200 meta-training episodes per sub-task, 150 meta-test
+episodes, GRU hidden size 64, the tasks' own 100-step episodes, 30 seeds (0..29) -- CPU hours per
+method and sequence; ``--jobs 2`` runs two (sequence, seed) pairs at a time. Flags given besides
+``--paper`` override its values; ``--methods all`` runs every method of :data:`METHODS`,
+``--methods table1`` the paper's Table I arms that exist here.
 
 Configuration: the ``Config`` dataclass below; every field is a ``--flag`` (``--paper`` picks the
 ``PAPER`` values first).
 
 Run:
-    python examples/c3f_navigation.py [--sequence 1] [--seeds 0,1] [--mode maml] [--paper]
-        [--meta-train-episodes 30] [--meta-test-episodes 30] [--hidden-size 16] [--max-steps 20]
-        [--outdir runs/c3f_navigation] [--threads 1] [--jobs 1] [--workers 1] [--wandb]
+    python examples/c3f_navigation.py [--sequences 1,2,3,4] [--methods C3F,DCG-transfer] [--seeds 0,1]
+        [--paper] [--meta-train-episodes 30] [--meta-test-episodes 30] [--hidden-size 16]
+        [--max-steps 20] [--outdir runs/c3f_navigation] [--threads 1] [--jobs 1] [--workers 1] [--wandb]
 """
 
 from __future__ import annotations
@@ -53,6 +66,7 @@ import csv
 import dataclasses
 import hashlib
 import json
+import math
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -69,32 +83,66 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from c3f.algorithms import DCG  # noqa: E402
+from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
-from c3f.evaluation import bootstrap_ci, normalised_score  # noqa: E402
+from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, TrainerConfig  # noqa: E402
-from c3f.meta.presets import navigation_dcg_config, navigation_trainer_config  # noqa: E402
+from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
+from c3f.protocols import Protocol, ProtocolResult, make_protocol  # noqa: E402
 
-METHODS = ("C3F", "DCG-transfer")
+
+@dataclass(frozen=True)
+class Method:
+    """One arm of Table I: the algorithm (a ``c3f.algorithms`` name) and the protocol (a
+    ``c3f.protocols`` name; ``mode``: the meta-update of the ``c3f`` protocol)."""
+
+    algorithm: str
+    protocol: str
+    mode: str | None = None
+
+    def make_protocol(self) -> Protocol:
+        return (
+            make_protocol(self.protocol)
+            if self.mode is None
+            else make_protocol(self.protocol, mode=self.mode)
+        )
+
+
+#: Every method by its label (the table's rows, the figures' legends).
+METHODS: dict[str, Method] = {
+    "C3F": Method("dcg", "c3f", "maml"),
+    "C3F-FOMAML": Method("dcg", "c3f", "fomaml"),
+    "C3F-Reptile": Method("dcg", "c3f", "reptile"),
+    "DCG-multitask": Method("dcg", "multitask"),
+    "DCG-scratch": Method("dcg", "scratch"),
+    "DCG-transfer": Method("dcg", "transfer"),
+    "QMIX-transfer": Method("qmix", "transfer"),
+    "QTRAN-transfer": Method("qtran", "transfer"),
+    "VDN-transfer": Method("vdn", "transfer"),
+    "IQL-transfer": Method("iql", "transfer"),
+    "C3F-QMIX": Method("qmix", "c3f", "maml"),
+}
+#: ``--methods table1``: the paper's Table I arms (UPDeT is not implemented yet).
+TABLE1 = ("C3F", "QMIX-transfer", "QTRAN-transfer", "DCG-transfer")
 
 
 @dataclass
 class Config:
     """Every setting of the recipe; each field is also a ``--flag`` (booleans are switches)."""
 
-    sequence: int = 1  # navigation task sequence, 1..4
+    sequences: str = "1"  # comma-separated navigation task sequences, each 1..4
+    methods: str = "C3F,DCG-transfer"  # comma-separated labels of METHODS, or "all" / "table1"
     seeds: str = "0,1,2"  # comma-separated run seeds
-    mode: str = "maml"  # C3F meta-update: maml, fomaml, reptile or multitask
     meta_train_episodes: int = 30  # episodes per meta-training sub-task (paper: 200)
     meta_test_episodes: int = 30  # fine-tuning episodes on the meta-testing sub-task (paper: 150)
     eval_every: int = 10  # meta-test episodes between greedy evaluations (logged to CSV)
     eval_episodes: int = 1  # greedy episodes per evaluation
     max_steps: int = 20  # episode length override for every task (0: the tasks' own, 100)
-    hidden_size: int = 16  # DCG GRU size (paper: 64)
-    # The other DCG settings are the ones the learning study chose (c3f.meta.presets, which says
-    # why); these flags are the budget-dependent ones.
+    hidden_size: int = 16  # GRU size of every algorithm's agents (paper: 64)
+    # The other settings are the ones the learning study chose (c3f.meta.presets, which says why),
+    # the same for every algorithm; these flags are the budget-dependent ones.
     batch_episodes: int = 16  # episodes per gradient step
     meta_batch_episodes: int = (
         8  # episodes of each MAML support and query batch (both fit a sub-task's buffer)
@@ -102,7 +150,7 @@ class Config:
     episodes_per_poll: int = 10  # episodes collected at once (one batched env); divides every episode count
     updates_per_episode: int = 4  # gradient steps per collected episode
     eps_anneal_steps: int = 300  # env steps of the linear epsilon schedule, 1 -> 0.05 (every training run)
-    fine_tune_eps_start: float = 0.3  # meta-test fine-tuning (both methods) starts from this epsilon
+    fine_tune_eps_start: float = 0.3  # meta-test fine-tuning (every method) starts from this epsilon
     fine_tune_eps_anneal_steps: int = 150  # ... and anneals it to 0.05 over this many env steps
     # Meta-update rates; MAML gradients are norm-clipped at 10 (MetaLearner's max_grad_norm), so
     # a step of eq. (4) moves theta by at most alpha * 10, one of eq. (5) by beta * 10 per task.
@@ -111,13 +159,13 @@ class Config:
     # the sub-task runs moved theta by a norm of ~3.7 from their common init, and a larger step of
     # eq. (5) leaves that region.
     alpha: float = 0.01  # MAML inner rate, eq. (4)
-    beta_utility: float = 0.002  # outer rate of the utility module (and encoder)
-    beta_payoff: float = 0.0016  # outer rate of the payoff module ("a little smaller")
+    beta_utility: float = 0.002  # outer rate of every module group (DCG: the utility module and encoder)
+    beta_payoff: float = 0.0016  # outer rate of DCG's payoff module ("a little smaller")
     bootstrap_resamples: int = 10_000
     checkpoint_every: int = 10  # episodes between the checkpoints of every training run
     outdir: str = "runs/c3f_navigation"
     threads: int = 1  # torch intra-op threads per process; tiny networks run fastest on one
-    jobs: int = 1  # seeds run in this many processes at once (each seed: C3F, then DCG-transfer)
+    jobs: int = 1  # (sequence, seed) pairs run in this many processes at once
     workers: int = 1  # MetaLearner worker processes for the independent meta-training sub-tasks
     wandb: bool = False  # also log every phase to torchrl's WandbLogger, offline (files in each run dir)
     paper: bool = False  # the paper-scale configuration (PAPER below)
@@ -153,8 +201,17 @@ def parse_config(argv: list[str] | None = None) -> Config:
     given = vars(parser.parse_args(argv))  # only the flags on the command line
     base = Config(**PAPER, paper=True) if given.get("paper") else Config()
     cfg = dataclasses.replace(base, **given)
-    if cfg.sequence not in (1, 2, 3, 4):
-        parser.error(f"--sequence {cfg.sequence}; expected 1..4")
+    try:
+        sequences = sequence_list(cfg)
+    except ValueError:
+        sequences = []
+    if not sequences or not set(sequences) <= {1, 2, 3, 4}:
+        parser.error(f"--sequences {cfg.sequences!r}; expected comma-separated sequences in 1..4, e.g. 1,2")
+    unknown = [m for m in method_list(cfg) if m not in METHODS]
+    if unknown or not method_list(cfg):
+        parser.error(
+            f"--methods {cfg.methods!r}; expected 'all', 'table1' or comma-separated labels of {list(METHODS)}"
+        )
     for name in (
         "jobs",
         "workers",
@@ -186,10 +243,22 @@ def seed_list(cfg: Config) -> list[int]:
     return [int(s) for s in cfg.seeds.split(",") if s.strip()]
 
 
-# -- the task sequence and the learners -----------------------------------------------------------
-def make_sequence(cfg: Config):
+def sequence_list(cfg: Config) -> list[int]:
+    return list(dict.fromkeys(int(s) for s in cfg.sequences.split(",") if s.strip()))
+
+
+def method_list(cfg: Config) -> list[str]:
+    if cfg.methods == "all":
+        return list(METHODS)
+    if cfg.methods == "table1":
+        return list(TABLE1)
+    return list(dict.fromkeys(m.strip() for m in cfg.methods.split(",") if m.strip()))
+
+
+# -- the task sequences and the learners ----------------------------------------------------------
+def make_sequence(cfg: Config, sequence: int):
     """The task sequence, every task's frozen config with ``max_steps`` replaced if asked."""
-    seq = task_sequence("navigation", cfg.sequence)
+    seq = task_sequence("navigation", sequence)
     if cfg.max_steps <= 0:
         return seq
 
@@ -201,9 +270,16 @@ def make_sequence(cfg: Config):
     )
 
 
-def make_algorithm(cfg: Config, fine_tune: bool = False) -> DCG:
-    """DCG for the training runs, or (``fine_tune``) for the meta-test fine-tuning of both methods."""
-    algorithm = DCG(navigation_dcg_config(hidden_size=cfg.hidden_size, eps_anneal_steps=cfg.eps_anneal_steps))
+def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Algorithm:
+    """The algorithm ``name`` for the training runs, or (``fine_tune``) for the meta-test fine-tuning."""
+    algorithm = make_algorithm(
+        name,
+        **{
+            **navigation_q_learning_settings(),
+            "hidden_size": cfg.hidden_size,
+            "eps_anneal_steps": cfg.eps_anneal_steps,
+        },
+    )
     if fine_tune:
         algorithm = algorithm.replace(
             eps_start=cfg.fine_tune_eps_start, eps_anneal_steps=cfg.fine_tune_eps_anneal_steps
@@ -211,9 +287,9 @@ def make_algorithm(cfg: Config, fine_tune: bool = False) -> DCG:
     return algorithm
 
 
-def make_trainer_config(cfg: Config) -> TrainerConfig:
-    """The training runs' settings (every phase, both methods)."""
-    task = make_sequence(cfg).test_task  # all tasks of a sequence share R_0 and N_max
+def make_trainer_config(cfg: Config, sequence: int) -> TrainerConfig:
+    """The training runs' settings (every phase, every method)."""
+    task = make_sequence(cfg, sequence).test_task  # all tasks of a sequence share R_0 and N_max
     return navigation_trainer_config(
         task.config,
         batch_episodes=cfg.batch_episodes,
@@ -223,22 +299,35 @@ def make_trainer_config(cfg: Config) -> TrainerConfig:
 
 
 def run_dir(cfg: Config) -> Path:
-    """``outdir/runs/<hash of the training settings>``: reruns resume, changed settings start afresh."""
+    """``outdir/runs/<hash of the training settings>``: reruns resume, changed settings start afresh
+    (the methods, sequences and seeds run are not training settings: adding some reuses the rest)."""
     keep = {
         k: v
         for k, v in dataclasses.asdict(cfg).items()
-        if k not in ("seeds", "outdir", "threads", "jobs", "workers", "wandb", "checkpoint_every")
+        if k
+        not in (
+            "sequences",
+            "methods",
+            "seeds",
+            "outdir",
+            "threads",
+            "jobs",
+            "workers",
+            "wandb",
+            "checkpoint_every",
+        )
     }
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
     return Path(cfg.outdir) / "runs" / digest
 
 
-def make_learner(cfg: Config, seed: int, method: str) -> MetaLearner:
+def make_learner(cfg: Config, sequence: int, seed: int, algorithm: str) -> MetaLearner:
+    """The meta-learner of one sequence, algorithm and seed, shared by every method of the algorithm."""
     return MetaLearner(
-        make_sequence(cfg),
-        make_algorithm(cfg),
-        trainer=make_trainer_config(cfg),
-        mode=cfg.mode,
+        make_sequence(cfg, sequence),
+        make_method_algorithm(cfg, algorithm),
+        trainer=make_trainer_config(cfg, sequence),
+        # beta_payoff names DCG's payoff group; the other algorithms have none and take beta throughout
         rates=MetaRates(alpha=cfg.alpha, beta=cfg.beta_utility, groups={"payoff": cfg.beta_payoff}),
         meta_train_episodes=cfg.meta_train_episodes,
         meta_test_episodes=cfg.meta_test_episodes,
@@ -246,48 +335,54 @@ def make_learner(cfg: Config, seed: int, method: str) -> MetaLearner:
         query_batch_episodes=cfg.meta_batch_episodes,
         eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes,
-        fine_tune_algorithm=make_algorithm(cfg, fine_tune=True),
+        fine_tune_algorithm=make_method_algorithm(cfg, algorithm, fine_tune=True),
         seed=seed,
-        workdir=run_dir(cfg) / method / f"seed{seed}",
+        workdir=run_dir(cfg) / f"seq{sequence}" / algorithm / f"seed{seed}",
         checkpoint_every=cfg.checkpoint_every,
         workers=cfg.workers,
         wandb=cfg.wandb,
     )
 
 
-def _summary(train_results, test: dict) -> dict:
-    times = [m["time_s"] for r in train_results for m in r.episode_metrics]
+def _summary(result: ProtocolResult, init_return: float) -> dict:
+    times = [m["time_s"] for r in result.train_results for m in r.episode_metrics]
+    test = result.test
     return {
-        "act": float(np.mean(times)),
+        "act": float(np.mean(times)) if times else math.nan,  # nan: no training before the meta-test
         "returns": list(test.episode_returns),
         "eval_at": list(test.eval_at),
         "eval_returns": list(test.eval_returns),
         "eval_params": list(test.eval_params),
-    }
-
-
-def run_seed(cfg: Config, seed: int) -> dict[str, dict]:
-    """Both methods for one seed: ``{method: {"act", "returns", "eval_at", "eval_returns",
-    "eval_params"}, "references": {"stop", "scripted"}}``; the references are the mean returns of the
-    stop and scripted policies on the greedy evaluation's worlds (the same for both methods)."""
-    torch.set_num_threads(cfg.threads)
-    learner = make_learner(cfg, seed, "C3F")
-    result = learner.run()
-    transfer = make_learner(cfg, seed, "DCG-transfer").sequential_transfer()
-    refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
-    return {
-        "C3F": _summary(result.train_results, result.meta_test),
-        "DCG-transfer": _summary(transfer.train_results, transfer.test),
-        "references": {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")},
         # the untrained network (the meta-training runs' common init) on the same worlds
-        "init_return": float(np.mean(learner.evaluate(learner.initial_params()))),
+        "init_return": init_return,
     }
+
+
+def run_seed(cfg: Config, sequence: int, seed: int) -> dict:
+    """Every method of ``cfg`` for one sequence and seed: ``{"sequence", "seed", "references": {"stop",
+    "scripted"}, "methods": {label: {"act", "returns", "eval_at", "eval_returns", "eval_params",
+    "init_return"}}}``; the references are the mean returns of the stop and scripted policies on the
+    greedy evaluation's worlds (the same for every method: they depend on the seed only)."""
+    torch.set_num_threads(cfg.threads)
+    labels = method_list(cfg)
+    out: dict = {"sequence": sequence, "seed": seed, "methods": {}}
+    for algorithm in dict.fromkeys(METHODS[m].algorithm for m in labels):
+        learner = make_learner(cfg, sequence, seed, algorithm)
+        init_return = float(np.mean(learner.evaluate(learner.initial_params())))
+        for label in labels:
+            if METHODS[label].algorithm == algorithm:
+                out["methods"][label] = _summary(METHODS[label].make_protocol().run(learner), init_return)
+    refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
+    out["references"] = {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")}
+    return out
 
 
 def normalised(result: dict, method: str) -> np.ndarray:
-    """The greedy evaluations of ``method`` in one seed's result, normalised (0 stop, 1 scripted)."""
+    """The greedy evaluations of ``method`` in one (sequence, seed) result, normalised (0 stop, 1 scripted)."""
     refs = result["references"]
-    return normalised_score(np.array(result[method]["eval_returns"]), refs["stop"], refs["scripted"])
+    return normalised_score(
+        np.array(result["methods"][method]["eval_returns"]), refs["stop"], refs["scripted"]
+    )
 
 
 # -- statistics, table and figures ----------------------------------------------------------------
@@ -301,39 +396,50 @@ def nearest_eval(eval_at: list[int], episode: int) -> int:
     return min(range(len(eval_at)), key=lambda i: (abs(eval_at[i] - episode), -eval_at[i]))
 
 
+def _cell(cfg: Config, values: np.ndarray) -> str:
+    if not np.isfinite(values).all():
+        return "n/a"
+    mean, lo, hi = bootstrap_ci(values, n_resamples=cfg.bootstrap_resamples)
+    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
 def make_table(cfg: Config, results: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """One row per sequence and method (``results``: :func:`run_seed`'s, every sequence and seed)."""
     points = checkpoints(cfg.meta_test_episodes)
-    eval_at = results[0]["C3F"]["eval_at"]
+    eval_at = results[0]["methods"][method_list(cfg)[0]]["eval_at"]
     greedy_points = sorted({eval_at[nearest_eval(eval_at, p)] for p in points})
     # the normalised score also before fine-tuning (ep 0) and of the untrained network (init)
     score_points = sorted({0, *greedy_points})
     header = [
+        "sequence",
         "method",
         "ACT(s)",
         *[f"return @ ep {p}" for p in points],
         *[f"greedy @ ep {p}" for p in greedy_points],
         "normalised @ init",
         *[f"normalised @ ep {p}" for p in score_points],
+        *[f"IQM normalised @ ep {p}" for p in greedy_points],
     ]
     rows = []
-    for method in METHODS:
-        act = np.array([r[method]["act"] for r in results])
-        returns = np.array([r[method]["returns"] for r in results])  # [S, episodes]
-        greedy = np.array([r[method]["eval_returns"] for r in results])  # [S, evaluations]
-        columns = [act, *[returns[:, p - 1] for p in points]]
-        columns += [greedy[:, eval_at.index(p)] for p in greedy_points]
-        scores = np.stack([normalised(r, method) for r in results])  # [S, evaluations]
-        refs = [r["references"] for r in results]
-        init = [
-            normalised_score(r["init_return"], f["stop"], f["scripted"])
-            for r, f in zip(results, refs, strict=True)
-        ]
-        columns += [np.array(init), *[scores[:, eval_at.index(p)] for p in score_points]]
-        cells = [method]
-        for values in columns:
-            mean, lo, hi = bootstrap_ci(values, n_resamples=cfg.bootstrap_resamples)
-            cells.append(f"{mean:.3f} [{lo:.3f}, {hi:.3f}]")
-        rows.append(cells)
+    for sequence in sequence_list(cfg):
+        runs = [r for r in results if r["sequence"] == sequence]
+        for method in method_list(cfg):
+            arm = [r["methods"][method] for r in runs]
+            returns = np.array([a["returns"] for a in arm])  # [S, episodes]
+            greedy = np.array([a["eval_returns"] for a in arm])  # [S, evaluations]
+            scores = np.stack([normalised(r, method) for r in runs])  # [S, evaluations]
+            init = np.array(
+                [
+                    normalised_score(a["init_return"], r["references"]["stop"], r["references"]["scripted"])
+                    for a, r in zip(arm, runs, strict=True)
+                ]
+            )
+            columns = [np.array([a["act"] for a in arm]), *[returns[:, p - 1] for p in points]]
+            columns += [greedy[:, eval_at.index(p)] for p in greedy_points]
+            columns += [init, *[scores[:, eval_at.index(p)] for p in score_points]]
+            cells = [str(sequence), method, *[_cell(cfg, values) for values in columns]]
+            cells += [f"{iqm(scores[:, eval_at.index(p)]):.3f}" for p in greedy_points]
+            rows.append(cells)
     return header, rows
 
 
@@ -344,17 +450,19 @@ def write_table(cfg: Config, header: list[str], rows: list[list[str]], outdir: P
         writer.writerows(rows)
     n = len(seed_list(cfg))
     note = (
-        f"Navigation sequence {cfg.sequence}, C3F mode {cfg.mode}, {n} seed(s), "
+        f"Navigation sequence(s) {cfg.sequences}, {n} seed(s), "
         f"{cfg.meta_train_episodes} meta-train episodes per sub-task, {cfg.meta_test_episodes} meta-test "
         f"episodes, max_steps {cfg.max_steps or 'task default'}, hidden {cfg.hidden_size}. "
-        "Mean [95% percentile-bootstrap CI over seeds]; ACT(s) = mean wall time per meta-training episode "
-        "(collection + learning); 'return' = the meta-test training return of that episode (epsilon-greedy, "
-        f"epsilon from {cfg.fine_tune_eps_start} to 0.05 over {cfg.fine_tune_eps_anneal_steps} steps); "
-        f"'greedy' = the mean return of {cfg.eval_episodes} greedy episode(s) after that many meta-test episodes; "
-        "'normalised' = (greedy - stop) / (scripted - stop) with the stop and scripted reference policies "
-        "(c3f.envs.navigation.policies) on the same worlds: 0 = the robots stand still, 1 = the heuristic; "
-        "'init' = the untrained network (the meta-training runs' common random init), 'ep 0' = the policy "
-        "the fine-tuning starts from (C3F: the meta policy; DCG-transfer: the last sub-task's policy)."
+        "Mean [95% percentile-bootstrap CI over seeds]; ACT(s) = mean wall time per training episode before "
+        "the meta-test (collection + learning; n/a from scratch); 'return' = the meta-test training return of "
+        f"that episode (epsilon-greedy, epsilon from {cfg.fine_tune_eps_start} to 0.05 over "
+        f"{cfg.fine_tune_eps_anneal_steps} steps); 'greedy' = the mean return of {cfg.eval_episodes} greedy "
+        "episode(s) after that many meta-test episodes; 'normalised' = (greedy - stop) / (scripted - stop) "
+        "with the stop and scripted reference policies (c3f.envs.navigation.policies) on the same worlds: "
+        "0 = the robots stand still, 1 = the heuristic; 'IQM' = the interquartile mean over seeds of the "
+        "normalised score; 'init' = the untrained network of the method's algorithm (the meta-training "
+        "runs' common random init), 'ep 0' = the policy the fine-tuning starts from (C3F: the meta policy; "
+        "transfer: the last sub-task's policy; multitask: the joint policy; scratch: a random init)."
     )
     if n == 1:
         note += " With one seed the CI collapses to the point."
@@ -370,61 +478,72 @@ def write_table(cfg: Config, header: list[str], rows: list[list[str]], outdir: P
     return text
 
 
-def plot_learning_curve(cfg: Config, results: list[dict], path: Path) -> None:
+def plot_learning_curve(cfg: Config, results: list[dict], sequence: int, path: Path) -> None:
     """Left: the meta-test training return per episode; right: the greedy normalised score at every
     evaluation (0 = stop, 1 = scripted); mean over seeds with the bootstrap band, one line per method."""
+    runs = [r for r in results if r["sequence"] == sequence]
     fig = Figure(figsize=(11, 4))
     FigureCanvasAgg(fig)
     raw, norm = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     episodes = np.arange(1, cfg.meta_test_episodes + 1)
-    eval_at = results[0]["C3F"]["eval_at"]
-    for method in METHODS:
-        returns = np.array([r[method]["returns"] for r in results])
+    for method in method_list(cfg):
+        returns = np.array([r["methods"][method]["returns"] for r in runs])
         mean, lo, hi = bootstrap_ci(returns, n_resamples=cfg.bootstrap_resamples)
         raw.plot(episodes, mean, label=method)
         raw.fill_between(episodes, lo, hi, alpha=0.25)
-        scores = np.stack([normalised(r, method) for r in results])
+        scores = np.stack([normalised(r, method) for r in runs])
         mean, lo, hi = bootstrap_ci(scores, n_resamples=cfg.bootstrap_resamples)
+        eval_at = runs[0]["methods"][method]["eval_at"]
         norm.plot(eval_at, mean, marker="o", label=method)
         norm.fill_between(eval_at, lo, hi, alpha=0.25)
     raw.set_xlabel("meta-test episode")
     raw.set_ylabel("training return (epsilon-greedy)")
     norm.set_xlabel("meta-test episodes before the evaluation")
     norm.set_ylabel("greedy normalised score (stop 0, scripted 1)")
-    for ax in (norm,):
-        ax.axhline(0.0, color="grey", linestyle=":", linewidth=1)
-        ax.axhline(1.0, color="grey", linestyle="--", linewidth=1)
+    norm.axhline(0.0, color="grey", linestyle=":", linewidth=1)
+    norm.axhline(1.0, color="grey", linestyle="--", linewidth=1)
     fig.suptitle(
-        f"Navigation sequence {cfg.sequence}: mean over {len(results)} seed(s), 95% bootstrap CI", fontsize=10
+        f"Navigation sequence {sequence}: mean over {len(runs)} seed(s), 95% bootstrap CI", fontsize=10
     )
-    raw.legend()
-    norm.legend()
+    raw.legend(fontsize=8)
+    norm.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
 
 
-def plot_c3f_rollout(cfg: Config, result: dict, seed: int, path: Path) -> None:
-    """Fig. 4: a greedy rollout on the meta-testing sub-task of the C3F policy after the meta-test
-    episode closest to the first reported point (the 50th of 150)."""
-    episode = checkpoints(cfg.meta_test_episodes)[0]
-    index = nearest_eval(result["eval_at"], episode)
-    episode = result["eval_at"][index]
-    task = make_sequence(cfg).test_task
-    torch.manual_seed(seed)
-    env = task.make_env()
+def plot_fig4(cfg: Config, result: dict, path: Path) -> None:
+    """Fig. 4: one panel per method, a greedy rollout on the meta-testing sub-task of the policy of
+    ``result``'s seed after the meta-test episode closest to the first reported point (the 50th of
+    150), every panel on the same world."""
+    sequence, seed, labels = result["sequence"], result["seed"], method_list(cfg)
+    task = make_sequence(cfg, sequence).test_task
     limit = task.config.max_steps
-    parts = make_algorithm(cfg).build(env)
-    parts.load_params(result["eval_params"][index], target=False)
-    env = parts.acting_env(env, limit)
-    env.set_seed(seed)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(limit, parts.policy, break_when_any_done=True)
-    env.close()
-    title = (
-        f"C3F ({cfg.mode}), task {task.name}, seed {seed}\ngreedy rollout after meta-test episode "
-        f"{episode}, return {float(rollout['next', 'reward'].sum()):.2f}"
+    columns = min(4, len(labels))
+    rows = math.ceil(len(labels) / columns)
+    fig = Figure(figsize=(4.5 * columns, 4.8 * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    for panel, label in enumerate(labels):
+        arm = result["methods"][label]
+        index = nearest_eval(arm["eval_at"], checkpoints(cfg.meta_test_episodes)[0])
+        torch.manual_seed(seed)
+        env = task.make_env()
+        parts = make_method_algorithm(cfg, METHODS[label].algorithm).build(env)
+        parts.load_params(arm["eval_params"][index], target=False)
+        env = parts.acting_env(env, limit)
+        env.set_seed(seed)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(limit, parts.policy, break_when_any_done=True)
+        env.close()
+        title = (
+            f"{label}, after meta-test episode {arm['eval_at'][index]}\n"
+            f"return {float(rollout['next', 'reward'].sum()):.1f}"
+        )
+        plot_rollout(rollout, task.config, title=title, ax=fig.add_subplot(rows, columns, panel + 1))
+    fig.suptitle(
+        f"Navigation sequence {sequence}, task {task.name}, seed {seed}: greedy rollouts", fontsize=11
     )
-    plot_rollout(rollout, task.config, title=title, path=path)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / fig.get_figheight()))  # room for the suptitle
+    fig.savefig(path)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -432,28 +551,32 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(cfg.threads)
     outdir = Path(cfg.outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    seeds = seed_list(cfg)
-    seq = make_sequence(cfg)
-    print(
-        f"c3f navigation: sequence {cfg.sequence} ({', '.join(t.name for t in seq.train_tasks)} -> "
-        f"{seq.test_task.name}), C3F mode {cfg.mode}, seeds {seeds}, {cfg.jobs} job(s)"
-    )
+    seeds, sequences, labels = seed_list(cfg), sequence_list(cfg), method_list(cfg)
+    for k in sequences:
+        seq = make_sequence(cfg, k)
+        print(
+            f"c3f navigation: sequence {k} ({', '.join(t.name for t in seq.train_tasks)} -> {seq.test_task.name})"
+        )
+    print(f"methods {labels}, seeds {seeds}, {cfg.jobs} job(s)")
+    pairs = [(k, s) for k in sequences for s in seeds]
     start = time.perf_counter()
     if cfg.jobs > 1:
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
-            results = list(pool.map(run_seed, [cfg] * len(seeds), seeds))
+            results = list(pool.map(run_seed, [cfg] * len(pairs), *zip(*pairs, strict=True)))
     else:
-        results = [run_seed(cfg, seed) for seed in seeds]
-    for seed, result in zip(seeds, results, strict=True):
-        final = {m: round(result[m]["returns"][-1], 2) for m in METHODS}
-        print(f"seed {seed}: last meta-test training returns {final}")
-    print(f"{len(seeds)} seed(s) in {time.perf_counter() - start:.1f} s")
+        results = [run_seed(cfg, k, s) for k, s in pairs]
+    for result in results:
+        final = {m: round(a["returns"][-1], 2) for m, a in result["methods"].items()}
+        print(f"sequence {result['sequence']} seed {result['seed']}: last meta-test training returns {final}")
+    print(f"{len(pairs)} (sequence, seed) pair(s) in {time.perf_counter() - start:.1f} s")
     header, rows = make_table(cfg, results)
     text = write_table(cfg, header, rows, outdir)
-    plot_learning_curve(cfg, results, outdir / "learning_curve.png")
-    plot_c3f_rollout(cfg, results[0]["C3F"], seeds[0], outdir / "trajectories.png")
-    print(f"outputs in {outdir}: table.md, table.csv, learning_curve.png, trajectories.png")
+    for k in sequences:
+        plot_learning_curve(cfg, results, k, outdir / f"learning_curve_seq{k}.png")
+        first = next(r for r in results if r["sequence"] == k)
+        plot_fig4(cfg, first, outdir / f"trajectories_seq{k}.png")
+    print(f"outputs in {outdir}: table.md, table.csv, learning_curve_seq<k>.png, trajectories_seq<k>.png")
     print(text)
 
 

@@ -59,7 +59,7 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
 
     md = (tmp_path / "table.md").read_text()
-    assert "| C3F |" in md and "| DCG-transfer |" in md
+    assert "| 1 | C3F |" in md and "| 1 | DCG-transfer |" in md
     assert "return @ ep 1" in md and "return @ ep 3" in md  # ~1/3, 2/3, 3/3 of 3 episodes
     assert "collapses to the point" in md  # one seed
     assert md.splitlines()[0] in result.stdout  # the table is printed
@@ -68,13 +68,14 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
         rows = list(csv.reader(f))
     # greedy evaluations at 0 and 3 (--eval-every 3) are the closest to episodes 1, 2, 3
     assert rows[0] == [
-        *("method", "ACT(s)", "return @ ep 1", "return @ ep 2", "return @ ep 3"),
+        *("sequence", "method", "ACT(s)", "return @ ep 1", "return @ ep 2", "return @ ep 3"),
         *("greedy @ ep 0", "greedy @ ep 3"),
         *("normalised @ init", "normalised @ ep 0", "normalised @ ep 3"),
+        *("IQM normalised @ ep 0", "IQM normalised @ ep 3"),
     ]
-    assert [r[0] for r in rows[1:]] == ["C3F", "DCG-transfer"]
-    for row in rows[1:]:
-        for cell in row[1:]:
+    assert [r[:2] for r in rows[1:]] == [["1", "C3F"], ["1", "DCG-transfer"]]
+    for row in [r[1:] for r in rows[1:]]:
+        for cell in row[1:-2]:
             match = CELL.match(cell)
             assert match, cell
             mean, lo, hi = map(float, match.groups())
@@ -84,14 +85,17 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
         # normalised = (greedy - stop) / (scripted - stop), the references on the evaluation's worlds
         recipe = _recipe()
         cfg = recipe.parse_config(args)
-        learner = recipe.make_learner(cfg, 0, "C3F")
+        learner = recipe.make_learner(cfg, 1, 0, "dcg")
         refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
         stop, scripted = (np.mean([r[k] for r in refs]) for k in ("stop", "scripted"))
         for greedy, score in ((row[5], row[8]), (row[6], row[9])):
             expected = (float(CELL.match(greedy).group(1)) - stop) / (scripted - stop)
             assert float(CELL.match(score).group(1)) == pytest.approx(expected, abs=2e-3)
+        # one seed: the IQM over seeds is that seed's score
+        for score, iqm_cell in ((row[8], row[10]), (row[9], row[11])):
+            assert float(iqm_cell) == pytest.approx(float(CELL.match(score).group(1)), abs=1e-3)
 
-    for name in ("learning_curve.png", "trajectories.png"):
+    for name in ("learning_curve_seq1.png", "trajectories_seq1.png"):
         path = tmp_path / name
         assert path.read_bytes()[:8] == PNG_MAGIC
         with Image.open(path) as image:
@@ -105,8 +109,37 @@ def test_seeds_in_parallel_jobs_give_the_same_table(tmp_path):
         assert result.returncode == 0, result.stderr[-3000:]
         with open(tmp_path / jobs / "table.csv", newline="") as f:
             # every column but ACT (a wall time)
-            tables.append([row[:1] + row[2:] for row in csv.reader(f)])
+            tables.append([row[:2] + row[3:] for row in csv.reader(f)])
     assert tables[0] == tables[1]
+
+
+def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path):
+    methods = "C3F,C3F-Reptile,DCG-scratch,QMIX-transfer,C3F-QMIX"
+    args = [*TINY, "--seeds", "0", "--sequences", "1,2", "--methods", methods, "--outdir", str(tmp_path)]
+    result = _run(*args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    with open(tmp_path / "table.csv", newline="") as f:
+        rows = {(r[0], r[1]): r for r in list(csv.reader(f))[1:]}
+    labels = methods.split(",")
+    assert list(rows) == [(k, m) for k in ("1", "2") for m in labels]
+    for k in ("1", "2"):
+        # from scratch nothing trains before the meta-test; C3F and its Reptile ablation meta-update
+        # the same meta-training runs (one MetaLearner per algorithm), so their ACT is the same
+        assert rows[k, "DCG-scratch"][2] == "n/a"
+        assert rows[k, "C3F"][2] == rows[k, "C3F-Reptile"][2] != "n/a"
+        for label in ("QMIX-transfer", "C3F-QMIX"):
+            assert CELL.match(rows[k, label][2]), rows[k, label]
+        for name in (f"learning_curve_seq{k}.png", f"trajectories_seq{k}.png"):
+            assert (tmp_path / name).read_bytes()[:8] == PNG_MAGIC
+    # one checkpoint folder per sequence and algorithm, each with the protocols' own fine-tunings
+    (run,) = (tmp_path / "runs").iterdir()
+    assert sorted(p.name for p in run.iterdir()) == ["seq1", "seq2"]
+    assert sorted(p.name for p in (run / "seq1").iterdir()) == ["dcg", "qmix"]
+    dcg = {p.stem for p in (run / "seq1" / "dcg" / "seed0" / "checkpoints").glob("*.pt")}
+    assert {"meta_train_0", "meta_test", "meta_test_reptile", "scratch_test"} <= dcg
+    assert not any(name.startswith("transfer") for name in dcg)
+    qmix = {p.stem for p in (run / "seq1" / "qmix" / "seed0" / "checkpoints").glob("*.pt")}
+    assert {"meta_train_0", "meta_test", "transfer_train_0", "transfer_test"} <= qmix
 
 
 def _recipe():
@@ -123,7 +156,9 @@ def _recipe():
         (["--jobs", "0"], "--jobs 0; expected an int >= 1"),
         (["--seeds", "a,b"], "--seeds 'a,b'; expected comma-separated ints"),
         (["--seeds", "-1"], "--seeds '-1'; expected comma-separated ints >= 0"),
-        (["--sequence", "5"], "--sequence 5; expected 1..4"),
+        (["--sequences", "5"], "--sequences '5'; expected comma-separated sequences in 1..4"),
+        (["--sequences", "x"], "--sequences 'x'; expected comma-separated sequences in 1..4"),
+        (["--methods", "C3F,PPO"], "--methods 'C3F,PPO'; expected 'all', 'table1' or comma-separated labels"),
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in"),
         (
             ["--meta-train-episodes", "25"],

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Table I, sequence 1, paper scale, seeds in pairs: each invocation resumes the finished seeds and
 # rewrites the table for all seeds so far.
+# Written before the recipe took --sequences / --methods: it now adds a sequence column and names the
+# figures learning_curve_seq1.png and trajectories_seq1.png; the command below still runs the same arms.
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 seeds=""

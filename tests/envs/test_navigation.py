@@ -597,6 +597,12 @@ def test_render_and_trajectory_png(tmp_path):
     # Lines: 5 flag poles, one path per slot 0-3, and for slot 4 the e-puck's path, its crash
     # cross and its TurtleBot3 substitute's path.
     assert len(fig.axes[0].lines) == 5 + 4 + 3
+    # into one panel of a given figure: the same drawing there, the other panel left empty
+    from matplotlib.figure import Figure
+
+    panels = Figure().subplots(1, 2)
+    assert plot_rollout(rollout, env.config, env_index=1, ax=panels[1]) is panels[1].figure
+    assert len(panels[1].lines) == 5 + 4 + 3 and not panels[0].lines
     with pytest.raises(ValueError, match=r"env_index=2 is out of range"):
         env.render(env_index=2)
 

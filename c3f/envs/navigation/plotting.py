@@ -143,6 +143,7 @@ def plot_trajectories(
     covered: np.ndarray | None = None,
     title: str | None = None,
     path: str | os.PathLike | None = None,
+    ax=None,
 ) -> Figure:
     """A Fig. 4-style trajectory plot: one colour per robot slot, a solid circle at the start, a
     dotted circle at the end, the path in between, the obstacles and the targets.
@@ -158,6 +159,7 @@ def plot_trajectories(
         covered: ``[n_targets]`` covered flags at the end (drawn green).
         title: axes title.
         path: if given, the PNG file to write.
+        ax: draw into these matplotlib axes (e.g. one panel of a figure) instead of a new figure.
 
     Examples:
         >>> import numpy as np
@@ -173,9 +175,11 @@ def plot_trajectories(
     if types is None:
         types = np.broadcast_to([TYPE_NAMES.index(t) for t in config.robot_types], (steps, n))
     types = np.asarray(types)
-    fig = Figure(figsize=(6, 6), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+    if ax is None:
+        fig = Figure(figsize=(6, 6), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot(1, 1, 1)
+    fig = ax.figure
     _draw_world(ax, config)
     _draw_targets(ax, np.asarray(targets), None if covered is None else np.asarray(covered, dtype=bool))
     for slot, color in enumerate(_colors(n)):
@@ -210,6 +214,7 @@ def plot_rollout(
     env_index: int = 0,
     title: str | None = None,
     path: str | os.PathLike | None = None,
+    ax=None,
 ) -> Figure:
     """:func:`plot_trajectories` of a :class:`~c3f.envs.navigation.NavigationEnv` rollout
     (``env.rollout(...)``: time is the last batch dim), read from its ``"state"`` entries. Only the
@@ -221,6 +226,7 @@ def plot_rollout(
         env_index: which env of a batched rollout.
         title: axes title.
         path: if given, the PNG file to write.
+        ax: draw into these matplotlib axes instead of a new figure.
 
     Examples:
         >>> from c3f.envs.navigation import NavigationEnv
@@ -249,4 +255,5 @@ def plot_rollout(
         covered=parts["covered"][-1],
         title=title,
         path=path,
+        ax=ax,
     )
