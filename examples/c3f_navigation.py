@@ -11,7 +11,8 @@ meta-testing sub-task). A method is an algorithm of ``c3f.algorithms`` trained b
   sub-task alone, from a random init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;
 * the paper's baselines by sequential transfer (each meta-training sub-task in turn, each run
   initialising the next, then the same fine-tuning): ``DCG-transfer``, ``QMIX-transfer``,
-  ``QTRAN-transfer``, and ``VDN-transfer``, ``IQL-transfer``.
+  ``QTRAN-transfer``, ``UPDeT-transfer`` (its transformer's token width is ``--hidden-size``), and
+  ``VDN-transfer``, ``IQL-transfer``.
 
 The methods of one algorithm share its runs (one ``MetaLearner`` per sequence, algorithm and seed):
 C3F and its FOMAML / Reptile ablations meta-update the same meta-training runs. Every method
@@ -120,12 +121,13 @@ METHODS: dict[str, Method] = {
     "DCG-transfer": Method("dcg", "transfer"),
     "QMIX-transfer": Method("qmix", "transfer"),
     "QTRAN-transfer": Method("qtran", "transfer"),
+    "UPDeT-transfer": Method("updet", "transfer"),
     "VDN-transfer": Method("vdn", "transfer"),
     "IQL-transfer": Method("iql", "transfer"),
     "C3F-QMIX": Method("qmix", "c3f", "maml"),
 }
-#: ``--methods table1``: the paper's Table I arms (UPDeT is not implemented yet).
-TABLE1 = ("C3F", "QMIX-transfer", "QTRAN-transfer", "DCG-transfer")
+#: ``--methods table1``: the paper's Table I arms.
+TABLE1 = ("C3F", "QMIX-transfer", "QTRAN-transfer", "DCG-transfer", "UPDeT-transfer")
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """The algorithms of c3f, as siblings: a config dataclass and a :class:`Algorithm` each.
 
 :data:`ALGORITHMS` names them; :func:`make_algorithm` builds one from its name and config fields.
-DCG is what C3F meta-learns; QMIX and QTRAN are the paper's value-based baselines, IQL and VDN the
-usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
+DCG is what C3F meta-learns; QMIX, QTRAN and UPDeT are the paper's value-based baselines, IQL and
+VDN the usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
 """
 
 from c3f.algorithms.common import Algorithm, AlgorithmConfig, Components, QLearningAlgorithm, QLearningConfig
@@ -10,6 +10,7 @@ from c3f.algorithms.dcg import DCG, DCGConfig
 from c3f.algorithms.iql import IQL, IQLConfig
 from c3f.algorithms.qmix import QMIX, QMIXConfig
 from c3f.algorithms.qtran import QTRAN, QTRANConfig
+from c3f.algorithms.updet import UPDeT, UPDeTConfig
 from c3f.algorithms.vdn import VDN, VDNConfig
 
 __all__ = [
@@ -19,6 +20,7 @@ __all__ = [
     "QMIX",
     "QTRAN",
     "VDN",
+    "UPDeT",
     "Algorithm",
     "AlgorithmConfig",
     "Components",
@@ -28,12 +30,13 @@ __all__ = [
     "QLearningConfig",
     "QMIXConfig",
     "QTRANConfig",
+    "UPDeTConfig",
     "VDNConfig",
     "make_algorithm",
 ]
 
 #: Every algorithm by its name.
-ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN)}
+ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN, UPDeT)}
 
 
 def make_algorithm(name: str, **config: object) -> Algorithm:
@@ -42,10 +45,10 @@ def make_algorithm(name: str, **config: object) -> Algorithm:
     Examples:
         >>> make_algorithm("qmix", hidden_size=32).config.hidden_size
         32
-        >>> make_algorithm("updet")
+        >>> make_algorithm("ppo")
         Traceback (most recent call last):
         ...
-        ValueError: name='updet'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran']
+        ValueError: name='ppo'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran', 'updet']
     """
     if name not in ALGORITHMS:
         raise ValueError(f"name={name!r}; expected one of {list(ALGORITHMS)}")

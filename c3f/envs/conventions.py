@@ -9,6 +9,8 @@ Examples:
     EnvSizes(observation_size=1, n_actions=3, n_agents=2, has_action_mask=True)
     >>> episode_limit(env, task)
     1
+    >>> list(observation_entities(make_task("navigation", "2x2").make_env()))
+    ['self', 'ranges', 'targets', 'teammates']
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any, NamedTuple
 
 from torchrl.envs import EnvBase
 
-__all__ = ["EnvSizes", "env_sizes", "episode_limit"]
+__all__ = ["EntitySlots", "EnvSizes", "env_sizes", "episode_limit", "observation_entities"]
 
 
 class EnvSizes(NamedTuple):
@@ -53,3 +55,42 @@ def episode_limit(env: EnvBase, task: Any = None) -> int | None:
             if isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1:
                 return int(value)
     return None
+
+
+class EntitySlots(NamedTuple):
+    """A run of equal-sized entity blocks in every agent's observation vector: the tokens of an
+    entity-based network (UPDeT). An env family describes its observation as ``{kind: EntitySlots}``
+    (``observation_entities()`` on its TorchRL env); kind ``"self"`` (one block) is the agent itself.
+
+    Examples:
+        >>> slots = EntitySlots(start=10, count=3, size=4, presence=0)
+        >>> [slice(slots.start + i * slots.size, slots.start + (i + 1) * slots.size) for i in range(2)]
+        [slice(10, 14, None), slice(14, 18, None)]
+    """
+
+    start: int  #: index of the first block's first feature
+    count: int  #: number of blocks (entities of this kind)
+    size: int  #: features per block
+    #: the feature (index within a block) that is 0 when the entity is absent or unseen, > 0 when it
+    #: is there; None: always there
+    presence: int | None = None
+    #: the entities' own actions: entity ``i``'s is action ``first_action + i`` (SMAC's "attack
+    #: enemy i"); None: the kind has none
+    first_action: int | None = None
+
+
+def observation_entities(env: EnvBase) -> dict[str, EntitySlots]:
+    """The env's ``{kind: EntitySlots}`` observation description (``observation_entities()`` of the
+    env or, under transforms, of its base env).
+
+    Raises:
+        ValueError: the env describes no entities.
+    """
+    for holder in (env, getattr(env, "base_env", None)):
+        describe = getattr(holder, "observation_entities", None)
+        if callable(describe):
+            return dict(describe())
+    raise ValueError(
+        f"env={type(env).__name__} has no observation_entities(); expected an env family that describes "
+        "its observation as entity blocks (navigation, skirmish)"
+    )

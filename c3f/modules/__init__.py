@@ -1,5 +1,5 @@
 """Building blocks: coordination graphs, max-plus, the DCG network, the GRU agents and mixers of the
-value-decomposition baselines, and the actors."""
+value-decomposition baselines, UPDeT's transformer agents, and the actors."""
 
 from c3f.modules.actors import DCGActor, EpsilonGreedyActor, GreedyActionSelector, MaxPlusActionSelector
 from c3f.modules.agents import GRUAgentNetwork
@@ -9,6 +9,7 @@ from c3f.modules.heads import PayoffHead, StateValueHead, UtilityHead
 from c3f.modules.maxplus import brute_force_argmax, joint_q, max_plus
 from c3f.modules.mixers import QMixer, QTranJointNetwork, SumMixer
 from c3f.modules.network import DCGValueNetwork
+from c3f.modules.updet import UPDeTAgentNetwork
 
 __all__ = [
     "CoordinationGraph",
@@ -24,6 +25,7 @@ __all__ = [
     "QTranJointNetwork",
     "StateValueHead",
     "SumMixer",
+    "UPDeTAgentNetwork",
     "UtilityHead",
     "brute_force_argmax",
     "edge_mask_from_adjacency",

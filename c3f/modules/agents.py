@@ -1,4 +1,5 @@
-"""The agent network of the value-decomposition baselines (IQL, VDN, QMIX): pymarl's RNN agent.
+"""The agent networks of the value-decomposition baselines (IQL, VDN, QMIX, QTRAN): pymarl's RNN agent,
+and what every agent network shares (:class:`AgentNetwork`; UPDeT's is the other one).
 
 ``Q_i(tau^i, .) = f(GRU history h^i)``: the same shared GRU history encoder as DCG's
 (:class:`~c3f.modules.MultiAgentGRUEncoder`) and the same per-agent linear head as DCG's utility
@@ -13,13 +14,35 @@ from collections.abc import Sequence
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 
-from c3f.modules.encoder import MultiAgentGRUEncoder
+from c3f.modules.encoder import MultiAgentGRUEncoder, RecurrentAgentEncoder
 from c3f.modules.heads import UtilityHead
 
-__all__ = ["GRUAgentNetwork"]
+__all__ = ["AgentNetwork", "GRUAgentNetwork"]
 
 
-class GRUAgentNetwork(TensorDictSequential):
+class AgentNetwork(TensorDictSequential):
+    """Per-agent Q-values ``(group, "action_value")`` ``[*B, N, A]``: a recurrent encoder (module 0,
+    a :class:`~c3f.modules.encoder.RecurrentAgentEncoder`) then a Q head (module 1), weights shared
+    by all agents. Subclasses set ``n_actions``, ``group`` and ``action_value_key``."""
+
+    n_actions: int
+    group: str
+    action_value_key: NestedKey
+
+    @property
+    def encoder(self) -> RecurrentAgentEncoder:
+        return self.module[0]
+
+    def parameter_groups(self) -> dict[str, list[str]]:
+        """Parameter names (as in ``named_parameters()``) of each module: ``encoder`` and ``utility``
+        (the per-agent Q head, DCG's utility head's counterpart)."""
+        return {
+            group: [f"module.{i}.{name}" for name, _ in self.module[i].named_parameters()]
+            for i, group in enumerate(("encoder", "utility"))
+        }
+
+
+class GRUAgentNetwork(AgentNetwork):
     """Per-agent Q-values ``(group, "action_value")`` ``[*B, N, A]`` from a GRU history, shared weights.
 
     Args:
@@ -71,15 +94,3 @@ class GRUAgentNetwork(TensorDictSequential):
         )
         super().__init__(encoder, head)
         self.n_actions, self.group = n_actions, group
-
-    @property
-    def encoder(self) -> MultiAgentGRUEncoder:
-        return self.module[0]
-
-    def parameter_groups(self) -> dict[str, list[str]]:
-        """Parameter names (as in ``named_parameters()``) of each module: ``encoder`` and ``utility``
-        (the per-agent Q head, DCG's utility head's counterpart)."""
-        return {
-            group: [f"module.{i}.{name}" for name, _ in self.module[i].named_parameters()]
-            for i, group in enumerate(("encoder", "utility"))
-        }

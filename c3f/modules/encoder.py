@@ -1,7 +1,12 @@
-"""The history encoder of DCG: one GRU shared by all agents.
+"""History encoders over an agent dimension: what a recurrent agent network shares, and DCG's GRU.
 
+:class:`RecurrentAgentEncoder` holds what every recurrent per-agent encoder needs in TorchRL --
+the keys, the primer of the recurrent state, and stepping (acting) vs unrolling over a time dim
+with episode resets (inside a loss) --; a subclass says only how one step maps its input and the
+previous state to its output and next state. :class:`MultiAgentGRUEncoder` is DCG's:
 ``h_t^i = GRUCell(ReLU(W [o_t^i, onehot(a_{t-1}^i)]), h_{t-1}^i)``, the same weights for every agent,
 and no agent-id input by default, so one encoder serves any team size and robot composition.
+UPDeT's entity transformer (:mod:`c3f.modules.updet`) is the other subclass.
 """
 
 from __future__ import annotations
@@ -15,48 +20,31 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
-__all__ = ["MultiAgentGRUEncoder"]
+__all__ = ["MultiAgentGRUEncoder", "RecurrentAgentEncoder"]
 
 
-class MultiAgentGRUEncoder(TensorDictModuleBase):
-    """A GRU history encoder over an agent dimension, with parameters shared across agents.
+class RecurrentAgentEncoder(TensorDictModuleBase):
+    """Base of the per-agent recurrent encoders: reads the agents' observations ``[*B, N, F]`` (and,
+    with ``n_actions``, their previous action one-hot ``[*B, N, A]``), the recurrent state
+    ``[*B, N, H]`` and the root ``is_init`` flag ``[*B, 1]`` (from :class:`~torchrl.envs.InitTracker`;
+    a missing state or flag counts as zeros / False); writes its output to ``out_key`` and the next
+    state to ``("next", hidden_key)``.
 
-    Reads the agents' observations ``[*B, N, F]`` (and, with ``n_actions``, their previous action
-    as a one-hot ``[*B, N, A]``), the recurrent state ``[*B, N, H]`` and the root ``is_init`` flag
-    ``[*B, 1]`` (from :class:`~torchrl.envs.InitTracker`; a missing state or flag counts as zeros /
-    False) and writes the history ``h_t`` to ``out_key`` and to ``("next", hidden_key)``.
-
-    * **Step mode** (acting, the default): one GRU step; the state restarts from zeros where
+    * **Step mode** (acting, the default): one step; the state restarts from zeros where
       ``is_init`` is set.
     * **Sequence mode** (under :func:`torchrl.modules.set_recurrent_mode` ``(True)``, as inside a
       :class:`~torchrl.objectives.LossModule`): the input has a time dim as its last batch dim,
-      ``[*B, T]``; the GRU unrolls from the state stored at ``t = 0`` and restarts where
+      ``[*B, T]``; the recurrence unrolls from the state stored at ``t = 0`` and restarts where
       ``is_init`` is set, so it reproduces a step-by-step rollout across episode resets.
 
-    Args:
-        observation_size: F, the per-agent observation size.
-
-    Keyword Args:
-        hidden_size: H (the reference uses 64).
-        n_actions: if given, the previous action one-hot (``last_action_key``) is part of the input.
-        group: the agent group of the default keys.
-        observation_key, last_action_key, hidden_key, out_key: keys; default ``(group, "observation")``,
-            ``(group, "prev_action")``, ``(group, "rnn_hidden")``, ``(group, "history")``.
-        is_init_key: the root reset flag (default ``"is_init"``).
-
-    Examples:
-        >>> from tensordict import TensorDict
-        >>> enc = MultiAgentGRUEncoder(4, hidden_size=8)
-        >>> td = TensorDict({"agents": TensorDict({"observation": torch.randn(3, 5, 4)}, [3, 5])}, [3])
-        >>> enc(td)["agents", "history"].shape
-        torch.Size([3, 5, 8])
+    Subclasses implement :meth:`_step` (and may implement :meth:`_unroll` faster than a loop).
     """
 
     def __init__(
         self,
         observation_size: int,
         *,
-        hidden_size: int = 64,
+        hidden_size: int,
         n_actions: int | None = None,
         group: str = "agents",
         observation_key: NestedKey | None = None,
@@ -80,8 +68,6 @@ class MultiAgentGRUEncoder(TensorDictModuleBase):
         self.in_keys = [self.observation_key, *([self.last_action_key] if n_actions else [])]
         self.in_keys += [self.hidden_key, self.is_init_key]
         self.out_keys = [self.out_key, ("next", *_as_tuple(self.hidden_key))]
-        self.embed = nn.Linear(observation_size + (n_actions or 0), hidden_size)
-        self.cell = nn.GRUCell(hidden_size, hidden_size)
 
     def make_primer(self, n_agents: int) -> TensorDictPrimer:
         """The env transform that adds the zero recurrent state (and previous action) at reset.
@@ -99,6 +85,7 @@ class MultiAgentGRUEncoder(TensorDictModuleBase):
         return TensorDictPrimer(spec, reset_key="_reset", expand_specs=True)
 
     def _inputs(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The per-step input ``[*B, (T,) N, F (+ A)]``: the observation (and previous action)."""
         obs = tensordict.get(self.observation_key)
         if obs.shape[-1] != self.observation_size:
             raise ValueError(
@@ -106,17 +93,97 @@ class MultiAgentGRUEncoder(TensorDictModuleBase):
             )
         if self.n_actions:
             obs = torch.cat([obs, tensordict.get(self.last_action_key).to(obs.dtype)], dim=-1)
-        return torch.relu(self.embed(obs))
+        return obs
 
-    def _step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        return self.cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])).view(h.shape)
+    def _step(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step: ``(output, next state)`` from the input ``x [*B, N, ...]`` and state ``h [*B, N, H]``."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement _step")
 
-    def _unroll(self, x: torch.Tensor, h: torch.Tensor, t_dim: int) -> torch.Tensor:
-        """The whole sequence ``x [*B, T, N, H]`` from ``h [*B, N, H]`` with no reset after ``t = 0``.
+    def _unroll(self, x: torch.Tensor, h: torch.Tensor, t_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The whole sequence ``x [*B, T, N, ...]`` from ``h [*B, N, H]`` with no reset after ``t = 0``:
+        ``(outputs, states)`` stacked on ``t_dim``."""
+        outs, states = [], []
+        for t in range(x.shape[t_dim]):
+            out, h = self._step(x.select(t_dim, t), h)
+            outs.append(out)
+            states.append(h)
+        return torch.stack(outs, dim=t_dim), torch.stack(states, dim=t_dim)
 
-        One fused ``torch.gru`` call over the cell's own weights: the same recurrence as stepping
-        :attr:`cell` (same values), about 1.6x faster forward + backward than a Python loop.
-        """
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x = self._inputs(tensordict)  # [*B, (T,) N, ...]
+        h0 = tensordict.get(self.hidden_key, None)
+        is_init = tensordict.get(self.is_init_key, None)
+        if recurrent_mode():
+            if tensordict.batch_dims < 1:
+                raise ValueError("sequence mode needs a time dim as the last batch dim of the input")
+            t_dim = tensordict.batch_dims - 1
+            n_dim = t_dim + 1  # the agent dim
+            h = x.new_zeros(*x.shape[:t_dim], x.shape[n_dim], self.hidden_size)
+            if h0 is not None:
+                h = h0.select(t_dim, 0).to(x.dtype)
+            if is_init is not None:
+                h = h.masked_fill(is_init.select(t_dim, 0).unsqueeze(-1), 0.0)
+            if is_init is None or not is_init.narrow(t_dim, 1, is_init.shape[t_dim] - 1).any():
+                out, states = self._unroll(x, h, t_dim)
+            else:
+                outs, hs = [], []
+                for t in range(x.shape[t_dim]):
+                    if t and is_init is not None:
+                        h = h.masked_fill(is_init.select(t_dim, t).unsqueeze(-1), 0.0)
+                    step_out, h = self._step(x.select(t_dim, t), h)
+                    outs.append(step_out)
+                    hs.append(h)
+                out, states = torch.stack(outs, dim=t_dim), torch.stack(hs, dim=t_dim)
+        else:
+            n_dim = tensordict.batch_dims
+            h = x.new_zeros(*x.shape[: n_dim + 1], self.hidden_size) if h0 is None else h0.to(x.dtype)
+            if is_init is not None:
+                h = h.masked_fill(is_init.unsqueeze(-1), 0.0)
+            out, states = self._step(x, h)
+        tensordict.set(self.out_key, out)
+        tensordict.set(("next", *_as_tuple(self.hidden_key)), states)
+        return tensordict
+
+
+class MultiAgentGRUEncoder(RecurrentAgentEncoder):
+    """A GRU history encoder over an agent dimension, with parameters shared across agents: DCG's
+    (and the value-decomposition agents') :class:`RecurrentAgentEncoder`, whose output, the history
+    ``h_t`` at ``out_key``, is also its next state.
+
+    Args:
+        observation_size: F, the per-agent observation size.
+
+    Keyword Args:
+        hidden_size: H (the reference uses 64).
+        n_actions: if given, the previous action one-hot (``last_action_key``) is part of the input.
+        group: the agent group of the default keys.
+        observation_key, last_action_key, hidden_key, out_key: keys; default ``(group, "observation")``,
+            ``(group, "prev_action")``, ``(group, "rnn_hidden")``, ``(group, "history")``.
+        is_init_key: the root reset flag (default ``"is_init"``).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> enc = MultiAgentGRUEncoder(4, hidden_size=8)
+        >>> td = TensorDict({"agents": TensorDict({"observation": torch.randn(3, 5, 4)}, [3, 5])}, [3])
+        >>> enc(td)["agents", "history"].shape
+        torch.Size([3, 5, 8])
+    """
+
+    def __init__(self, observation_size: int, *, hidden_size: int = 64, **kwargs) -> None:
+        super().__init__(observation_size, hidden_size=hidden_size, **kwargs)
+        self.embed = nn.Linear(observation_size + (self.n_actions or 0), hidden_size)
+        self.cell = nn.GRUCell(hidden_size, hidden_size)
+
+    def _inputs(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return torch.relu(self.embed(super()._inputs(tensordict)))
+
+    def _step(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])).view(h.shape)
+        return h, h
+
+    def _unroll(self, x: torch.Tensor, h: torch.Tensor, t_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """One fused ``torch.gru`` call over the cell's own weights: the same recurrence as stepping
+        :attr:`cell` (same values), about 1.6x faster forward + backward than a Python loop."""
         seq = x.movedim(t_dim, 0)  # [T, *B, N, H]
         shape = seq.shape
         seq = seq.reshape(shape[0], -1, shape[-1])
@@ -127,39 +194,8 @@ class MultiAgentGRUEncoder(TensorDictModuleBase):
             out, _ = torch.gru(
                 seq, h.reshape(1, -1, h.shape[-1]), params, True, 1, 0.0, self.training, False, False
             )
-        return out.reshape(shape[:-1] + (self.hidden_size,)).movedim(0, t_dim)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        x = self._inputs(tensordict)  # [*B, (T,) N, H]
-        h0 = tensordict.get(self.hidden_key, None)
-        is_init = tensordict.get(self.is_init_key, None)
-        if recurrent_mode():
-            if tensordict.batch_dims < 1:
-                raise ValueError("sequence mode needs a time dim as the last batch dim of the input")
-            t_dim = tensordict.batch_dims - 1
-            h = x.new_zeros(*x.shape[:t_dim], *x.shape[t_dim + 1 : -1], self.hidden_size)
-            if h0 is not None:
-                h = h0.select(t_dim, 0).to(x.dtype)
-            if is_init is not None:
-                h = h.masked_fill(is_init.select(t_dim, 0).unsqueeze(-1), 0.0)
-            if is_init is None or not is_init.narrow(t_dim, 1, is_init.shape[t_dim] - 1).any():
-                out = self._unroll(x, h, t_dim)
-            else:
-                history = []
-                for t in range(x.shape[t_dim]):
-                    if t and is_init is not None:
-                        h = h.masked_fill(is_init.select(t_dim, t).unsqueeze(-1), 0.0)
-                    h = self._step(x.select(t_dim, t), h)
-                    history.append(h)
-                out = torch.stack(history, dim=t_dim)
-        else:
-            h = x.new_zeros(*x.shape[:-1], self.hidden_size) if h0 is None else h0.to(x.dtype)
-            if is_init is not None:
-                h = h.masked_fill(is_init.unsqueeze(-1), 0.0)
-            out = self._step(x, h)
-        tensordict.set(self.out_key, out)
-        tensordict.set(("next", *_as_tuple(self.hidden_key)), out)
-        return tensordict
+        out = out.reshape(shape[:-1] + (self.hidden_size,)).movedim(0, t_dim)
+        return out, out
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:

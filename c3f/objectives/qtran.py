@@ -24,7 +24,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import set_recurrent_mode
 
-from c3f.modules.agents import GRUAgentNetwork
+from c3f.modules.agents import AgentNetwork
 from c3f.modules.mixers import QTranJointNetwork
 from c3f.objectives.common import (
     EpisodeLossKeys,
@@ -42,10 +42,12 @@ class QTranNetwork(nn.Module):
     """The agents and QTRAN's joint networks as one module (``value_network_params`` keys
     ``("agents", ...)`` and ``("mixer", ...)``)."""
 
-    def __init__(self, agents: GRUAgentNetwork, joint: QTranJointNetwork) -> None:
+    def __init__(self, agents: AgentNetwork, joint: QTranJointNetwork) -> None:
         super().__init__()
-        if not isinstance(agents, GRUAgentNetwork):
-            raise ValueError(f"agents is a {type(agents).__name__}; expected a GRUAgentNetwork")
+        if not isinstance(agents, AgentNetwork):
+            raise ValueError(
+                f"agents is a {type(agents).__name__}; expected an AgentNetwork (GRU or UPDeT agents)"
+            )
         if not isinstance(joint, QTranJointNetwork):
             raise ValueError(f"joint is a {type(joint).__name__}; expected a QTranJointNetwork")
         self.agents = agents

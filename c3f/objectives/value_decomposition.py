@@ -25,7 +25,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import set_recurrent_mode
 
-from c3f.modules.agents import GRUAgentNetwork
+from c3f.modules.agents import AgentNetwork
 from c3f.objectives.common import (
     LOSS_FUNCTIONS,
     EpisodeLossKeys,
@@ -44,15 +44,17 @@ class ValueDecompositionNetwork(nn.Module):
     (``value_network_params`` keys ``("agents", ...)`` and ``("mixer", ...)``).
 
     Args:
-        agents: the :class:`~c3f.modules.GRUAgentNetwork`.
+        agents: the agents (:class:`~c3f.modules.GRUAgentNetwork`, UPDeT's network).
         mixer: a mixer ``(agent_values [*B, N], state [*B, S] | None) -> [*B]`` with a
             ``needs_state`` attribute, or None (IQL: no mixing).
     """
 
-    def __init__(self, agents: GRUAgentNetwork, mixer: nn.Module | None = None) -> None:
+    def __init__(self, agents: AgentNetwork, mixer: nn.Module | None = None) -> None:
         super().__init__()
-        if not isinstance(agents, GRUAgentNetwork):
-            raise ValueError(f"agents is a {type(agents).__name__}; expected a GRUAgentNetwork")
+        if not isinstance(agents, AgentNetwork):
+            raise ValueError(
+                f"agents is a {type(agents).__name__}; expected an AgentNetwork (GRU or UPDeT agents)"
+            )
         if mixer is not None and not hasattr(mixer, "needs_state"):
             raise ValueError(
                 f"mixer is a {type(mixer).__name__}; expected a c3f mixer (with needs_state) or None"

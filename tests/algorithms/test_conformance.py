@@ -139,7 +139,11 @@ def test_compatible_and_replace(name_and_batch):
         algorithm.replace(no_such_field=1)
 
 
-@pytest.mark.parametrize("name", NAMES)
+# UPDeT steps its transformer through time in Python (its hidden token is recurrent): ~1.4 s per
+# episode here, so its learning test runs with the slow tests.
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n == "updet" else n for n in NAMES]
+)
 def test_learns_one_robot_to_one_target(name):
     # 1x1 with 30-step episodes: every algorithm reduces to a DRQN here, so each must learn it.
     task = make_task("navigation", "1x1").replace_config(max_steps=30)
@@ -160,8 +164,10 @@ def test_learns_one_robot_to_one_target(name):
 
 
 def test_make_algorithm_bad_input():
-    with pytest.raises(ValueError, match="name=.updet."):
-        make_algorithm("updet")
+    with pytest.raises(ValueError, match="name='ppo'; expected one of .*'updet'"):
+        make_algorithm("ppo")
+    with pytest.raises(ValueError, match="mixer='sum'; expected 'qmix' or 'vdn'"):
+        make_algorithm("updet", mixer="sum")
     with pytest.raises(ValueError, match="config is a VDNConfig; expected a DCGConfig"):
         ALGORITHMS["dcg"](ALGORITHMS["vdn"].config_class())
     with pytest.raises(ValueError, match="hidden_size=0"):

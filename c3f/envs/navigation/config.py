@@ -21,6 +21,8 @@ from numbers import Integral
 
 import numpy as np
 
+from c3f.envs.conventions import EntitySlots
+
 __all__ = [
     "ACTION_NAMES",
     "EPUCK",
@@ -484,6 +486,27 @@ class NavigationConfig:
             out[name] = slice(start, start + size)
             start += size
         return out
+
+    def observation_entities(self) -> dict[str, EntitySlots]:
+        """:meth:`observation_layout` as entity blocks (the tokens of UPDeT): ``self`` (type,
+        position, heading, velocity), ``ranges`` (the range scan, one block), ``targets``
+        (``max_targets`` x ``(dx, dy, valid)``, there when ``valid``) and ``teammates``
+        (``max_robots - 1`` x ``(in_range, dx, dy, type one-hot)``, there when in range).
+
+        Examples:
+            >>> cfg = NavigationConfig(robot_types=("epuck",), start_positions=((0.0, 0.0),))
+            >>> cfg.observation_entities()["targets"]
+            EntitySlots(start=8, count=8, size=3, presence=2, first_action=None)
+        """
+        layout = self.observation_layout()
+        return {
+            "self": EntitySlots(0, 1, layout["velocity"].stop),
+            "ranges": EntitySlots(layout["ranges"].start, 1, self.n_rays),
+            "targets": EntitySlots(layout["targets"].start, self.max_targets, 3, presence=2),
+            "teammates": EntitySlots(
+                layout["teammates"].start, self.max_robots - 1, 3 + len(TYPE_NAMES), presence=0
+            ),
+        }
 
     @property
     def obs_dim(self) -> int:

@@ -234,6 +234,10 @@ class NavigationEnv(EnvBase):
         self.core.seed(seed)
 
     # -- pictures --------------------------------------------------------------------------------
+    def observation_entities(self) -> dict:
+        """The observation as entity blocks: :meth:`NavigationConfig.observation_entities`."""
+        return self.config.observation_entities()
+
     def render(self, env_index: int = 0) -> np.ndarray:
         """An ``[H, W, 3]`` uint8 picture of world ``env_index`` (no display needed).
 

@@ -58,6 +58,7 @@ import math
 
 import torch
 
+from c3f.envs.conventions import EntitySlots
 from c3f.envs.skirmish.scenario import SkirmishScenario
 from c3f.envs.skirmish.units import (
     GAME_LOOPS_PER_SECOND,
@@ -751,6 +752,31 @@ class SkirmishCore:
             [0, 1, 1, 1, 1, -1]
         """
         return self.unit_type[: self.n_allies]
+
+    def observation_entities(self) -> dict[str, EntitySlots]:
+        """The observation layout of the class docstring as entity blocks (the tokens of UPDeT):
+        ``self`` (own hp, shield, type one-hot), ``moves`` (the 4 move-availability bits), ``enemies``
+        (``M`` x ``[attackable, dist, dx, dy, hp, shield, type]``; enemy ``i``'s own action is
+        "attack ``i``", action ``6 + i``; no presence flag: an unseen enemy's block is zeros) and
+        ``allies`` (``N - 1`` x ``[visible, ...]``, there when visible).
+
+        Examples:
+            >>> from c3f.envs.skirmish.scenario import SkirmishScenario
+            >>> core = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s4z"))
+            >>> core.observation_entities()["enemies"]
+            EntitySlots(start=4, count=6, size=8, presence=None, first_action=6)
+        """
+        n, m, t = self.n_allies, self.n_enemies, self.n_types
+        enemy = 6 + t
+        ally = enemy + (self.n_actions if self.scenario.obs_last_action else 0)
+        out = {
+            "self": EntitySlots(self.obs_size - (2 + t), 1, 2 + t),
+            "moves": EntitySlots(0, 1, 4),
+            "enemies": EntitySlots(4, m, enemy, first_action=N_ACTIONS_NO_ATTACK),
+        }
+        if n > 1:
+            out["allies"] = EntitySlots(4 + m * enemy, n - 1, ally, presence=0)
+        return out
 
     def __repr__(self) -> str:
         return (

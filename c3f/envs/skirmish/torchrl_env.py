@@ -204,6 +204,10 @@ class SkirmishEnv(EnvBase):
         tensordict.set((self.group, "action"), spec.rand())
         return tensordict
 
+    def observation_entities(self) -> dict:
+        """The observation as entity blocks: :meth:`SkirmishCore.observation_entities`."""
+        return self.core.observation_entities()
+
     def render(self, index: int = 0, **kwargs) -> np.ndarray:
         """An RGB picture ``[H, W, 3]`` uint8 of battle ``index`` (see :func:`~c3f.envs.skirmish.render.render_battle`).
 
