@@ -1,15 +1,16 @@
-"""ACT: the average computation time per meta-training episode (paper Table I), navigation sequence 1.
+"""ACT: the average computation time per meta-training episode (paper Table I), navigation sequence 1,
+for every algorithm (``--algorithms``, default DCG and QMIX).
 
 For each meta-training sub-task of navigation sequence 1 (tasks I, II, III: 5 robots, 100-step
-episodes) it runs the DCG training run of C3F's meta-training phase -- ``SubTaskTrainer`` at paper
-scale (GRU 64) -- with two settings and reads the wall time of every episode (collection +
-learning, the ``time_s`` the recipe's ACT averages):
+episodes) it runs the training run of a meta-training (or transfer) phase of each algorithm --
+``SubTaskTrainer`` at paper scale (GRU 64; UPDeT: tokens of width 64) -- with two settings and reads
+the wall time of every episode (collection + learning, the ``time_s`` the recipe's ACT averages):
 
-* "reference": the DCG reference's use of the budget (one episode per poll, one gradient step on
-  32 whole episodes per episode once 32 are stored);
-* "chosen": the settings of ``c3f.meta.presets.navigation_dcg_config`` that the learning study chose
-  (10 episodes per poll from one batched env, 4 gradient steps on 16 episodes per episode once 16
-  are stored).
+* "reference": the DCG reference's (pymarl's) use of the budget (one episode per poll, one gradient
+  step on 32 whole episodes per episode once 32 are stored);
+* "chosen": the settings of ``c3f.meta.presets`` that the learning study chose, the same for every
+  algorithm (10 episodes per poll from one batched env, 4 gradient steps on 16 episodes per episode
+  once 16 are stored, Adam).
 
 In the same run, as the baseline, the same TorchRL ``Collector`` set-up collects episodes with a
 uniformly random policy: the cost of the env and the collector alone, the floor under any learner's
@@ -22,10 +23,13 @@ Rows, per setting:
   there is a later one);
 * "collection + update": the episodes from the first update on;
 * "ACT over 200 episodes": ``(w * collection + (200 - w) * (collection + update)) / 200`` with ``w``
-  the episodes before learning starts: the mean a 200-episode meta-training run of the paper has.
+  the episodes before learning starts: the mean a 200-episode meta-training run of the paper has;
+* "ACT / QMIX's ACT" (when QMIX is measured): each algorithm's wall clock relative to QMIX's on the
+  same tasks, settings and thread count (anchor: DCG-S costs 2.2-4.4x QMIX in published logs; goal of
+  the algorithms issue: DCG <= 1.5x).
 
 Anchor: the paper's Table I reports 31-44 s per episode (Webots). Goal of the issue: <= 0.3 s on 2
-CPU cores. Run: ``python benchmarks/bench_act.py [--episodes 48] [--threads 1,2]`` (on a quiet
+CPU cores. Run: ``python benchmarks/bench_act.py [--algorithms dcg,qmix] [--settings chosen] [--episodes 48] [--threads 1,2]`` (on a quiet
 machine: the figures are wall times).
 """
 
@@ -41,10 +45,10 @@ from torchrl.collectors import Collector
 from torchrl.envs import StepCounter
 from torchrl.envs.utils import RandomPolicy
 
-from c3f.algorithms import DCG, DCGConfig
+from c3f.algorithms import ALGORITHMS, Algorithm, make_algorithm
 from c3f.envs import task_sequence
 from c3f.meta import SubTaskTrainer, TrainerConfig
-from c3f.meta.presets import navigation_dcg_config, navigation_trainer_config
+from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config
 
 WARM_UP = 31  # episodes before the buffer holds batch_episodes = 32
 
@@ -74,17 +78,20 @@ def random_policy_episode_s(task, episodes: int) -> float:
     return float(np.mean(times))
 
 
-def settings(name: str, task) -> tuple[DCG, TrainerConfig]:
+def settings(name: str, algorithm: str, task) -> tuple[Algorithm, TrainerConfig]:
     if name == "reference":
-        return DCG(DCGConfig(hidden_size=64, eps_anneal_steps=10_000)), TrainerConfig(batch_episodes=32)
-    return DCG(navigation_dcg_config(hidden_size=64)), navigation_trainer_config(task.config)
+        return make_algorithm(algorithm, hidden_size=64, eps_anneal_steps=10_000), TrainerConfig(
+            batch_episodes=32
+        )
+    chosen = make_algorithm(algorithm, **{**navigation_q_learning_settings(), "hidden_size": 64})
+    return chosen, navigation_trainer_config(task.config)
 
 
-def dcg_episode_s(
-    setup: tuple[DCG, TrainerConfig], task, episodes: int, seed: int
+def episode_s(
+    setup: tuple[Algorithm, TrainerConfig], task, episodes: int, seed: int
 ) -> tuple[float, float, int]:
-    """(collection-only, collection + update) mean episode wall times of a paper-scale DCG run, and
-    the number of episodes before its first update."""
+    """(collection-only, collection + update) mean episode wall times of a paper-scale training run,
+    and the number of episodes before its first update."""
     algorithm, config = setup
     episodes -= episodes % config.episodes_per_poll
     result = SubTaskTrainer(task, algorithm, config, episodes=episodes, seed=seed).run()
@@ -101,7 +108,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=48, help="episodes per run (>= 33)")
     parser.add_argument("--settings", default="reference,chosen", help="comma-separated: reference, chosen")
     parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
+    parser.add_argument(
+        "--algorithms", default="dcg,qmix", help=f"comma-separated, from {', '.join(ALGORITHMS)}"
+    )
     args = parser.parse_args()
+    algorithms = [a for a in args.algorithms.split(",") if a]
+    if not algorithms or any(a not in ALGORITHMS for a in algorithms):
+        parser.error(
+            f"--algorithms {args.algorithms!r}; expected comma-separated names from {', '.join(ALGORITHMS)}"
+        )
     if args.episodes <= WARM_UP + 1:
         parser.error(f"--episodes {args.episodes}; expected >= {WARM_UP + 2} (updates start at episode 32)")
     try:
@@ -114,26 +129,34 @@ def main() -> None:
     if not chosen or any(s not in ("reference", "chosen") for s in chosen):
         parser.error(f"--settings {args.settings!r}; expected comma-separated names from reference, chosen")
     tasks = task_sequence("navigation", 1).train_tasks
-    rows = []
+    rows, ratios = [], []
     for threads in thread_counts:
         torch.set_num_threads(threads)
         print(machine_description())
         random_s = [random_policy_episode_s(task, 20) for task in tasks]
         rows.append((threads, "random policy, collection (baseline)", float(np.mean(random_s))))
         for name in chosen:
-            dcg = [
-                dcg_episode_s(settings(name, task), task, args.episodes, seed=i)
-                for i, task in enumerate(tasks)
-            ]
-            collect = float(np.mean([c for c, _, _ in dcg]))
-            update = float(np.mean([u for _, u, _ in dcg]))
-            warm_up = dcg[0][2]
-            act = (warm_up * collect + (200 - warm_up) * update) / 200
-            rows += [
-                (threads, f"DCG {name}, collection only", collect),
-                (threads, f"DCG {name}, collection + update", update),
-                (threads, f"DCG {name}, ACT over 200 episodes", act),
-            ]
+            acts = {}
+            for algorithm in algorithms:
+                runs = [
+                    episode_s(settings(name, algorithm, task), task, args.episodes, seed=i)
+                    for i, task in enumerate(tasks)
+                ]
+                collect = float(np.mean([c for c, _, _ in runs]))
+                update = float(np.mean([u for _, u, _ in runs]))
+                warm_up = runs[0][2]
+                acts[algorithm] = (warm_up * collect + (200 - warm_up) * update) / 200
+                label = ALGORITHMS[algorithm].__name__
+                rows += [
+                    (threads, f"{label} {name}, collection only", collect),
+                    (threads, f"{label} {name}, collection + update", update),
+                    (threads, f"{label} {name}, ACT over 200 episodes", acts[algorithm]),
+                ]
+            if "qmix" in acts:
+                for algorithm, act in acts.items():
+                    if algorithm != "qmix":
+                        label = ALGORITHMS[algorithm].__name__
+                        ratios.append((threads, f"{label} {name} ACT / QMIX {name} ACT", act / acts["qmix"]))
     print("\nNavigation sequence 1 (tasks I, II, III), 5 robots, 100-step episodes, GRU 64")
     print("| torch threads | what | s / episode | x random-policy collection | vs paper ACT 31-44 s |")
     print("|---|---|---|---|---|")
@@ -143,7 +166,12 @@ def main() -> None:
         print(
             f"| {threads} | {what} | {seconds:.3f} | {ratio:.2f} | {31 / seconds:.0f}-{44 / seconds:.0f}x faster |"
         )
-    print("\nGoal: <= 0.3 s per episode (ACT) on 2 CPU cores.")
+    if ratios:
+        print("\n| torch threads | wall clock vs QMIX | ratio |")
+        print("|---|---|---|")
+        for threads, what, ratio in ratios:
+            print(f"| {threads} | {what} | {ratio:.2f} |")
+    print("\nGoals: DCG's ACT <= 0.3 s per episode on 2 CPU cores; DCG <= 1.5x QMIX's wall clock.")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ Methods (``--methods``, comma-separated):
   run on the same budget in one-world episodes (frames / episode length);
 * ``anchor-iql``: the same anchor without a mixer: independent Q-learning, every agent's Q trained by
   TorchRL's ``DQNLoss`` on the team reward;
-* ``iql``, ``vdn``, ``qmix``: the baselines of ``c3f.algorithms`` (GRU agents, episode replay) with
+* ``iql``, ``vdn``, ``qmix``, ``qtran``, ``updet``: the baselines of ``c3f.algorithms`` (GRU agents;
+  UPDeT's transformer agents with tokens of width ``--hidden-size``; episode replay) with
   the same trainer settings as ``dcg`` and the same optimiser and exploration.
 
 Outputs, under ``--outdir`` (basename ``--report``, default ``study``): ``study.md`` (references, then
@@ -77,7 +78,7 @@ from c3f.meta.presets import (  # noqa: E402
 #: The anchors' methods and their mixer (c3f.anchors); every other method runs c3f's trainer.
 ANCHORS = {"anchor-vdn": "vdn", "anchor-iql": "iql"}
 #: The baselines of c3f.algorithms, with DCG's chosen trainer, optimiser and exploration settings.
-BASELINES = ("iql", "vdn", "qmix")
+BASELINES = ("iql", "vdn", "qmix", "qtran", "updet")
 METHODS = ("dcg", "dcg-no-shaping", "vdn-graph", "dcg-gru128", "dcg-reference", *BASELINES, *ANCHORS)
 
 
