@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
+from torch import nn
 
 from c3f.modules.encoder import MultiAgentGRUEncoder, RecurrentAgentEncoder
 from c3f.modules.heads import UtilityHead
@@ -23,11 +24,36 @@ __all__ = ["AgentNetwork", "GRUAgentNetwork"]
 class AgentNetwork(TensorDictSequential):
     """Per-agent Q-values ``(group, "action_value")`` ``[*B, N, A]``: a recurrent encoder (module 0,
     a :class:`~c3f.modules.encoder.RecurrentAgentEncoder`) then a Q head (module 1), weights shared
-    by all agents. Subclasses set ``n_actions``, ``group`` and ``action_value_key``."""
+    by all agents.
 
-    n_actions: int
-    group: str
-    action_value_key: NestedKey
+    Args:
+        encoder: the encoder, built for ``group``.
+        head: ``nn.Module`` from the encoder's output to the Q-values ``[*B, N, A]``.
+        n_actions: A.
+        group: the agent group.
+        action_value_key: where the Q-values go (default ``(group, "action_value")``).
+    """
+
+    def __init__(
+        self,
+        encoder: RecurrentAgentEncoder,
+        head: nn.Module,
+        *,
+        n_actions: int,
+        group: str,
+        action_value_key: NestedKey | None = None,
+    ) -> None:
+        self.action_value_key = action_value_key or (group, "action_value")
+        super().__init__(
+            encoder, TensorDictModule(head, in_keys=[encoder.out_key], out_keys=[self.action_value_key])
+        )
+        self.n_actions, self.group = n_actions, group
+
+    @staticmethod
+    def check_n_actions(n_actions: int) -> int:
+        if not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1:
+            raise ValueError(f"n_actions={n_actions!r}; expected an int >= 1")
+        return n_actions
 
     @property
     def encoder(self) -> RecurrentAgentEncoder:
@@ -77,8 +103,7 @@ class GRUAgentNetwork(AgentNetwork):
         observation_key: NestedKey | None = None,
         action_value_key: NestedKey | None = None,
     ) -> None:
-        if not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1:
-            raise ValueError(f"n_actions={n_actions!r}; expected an int >= 1")
+        self.check_n_actions(n_actions)
         encoder = MultiAgentGRUEncoder(
             observation_size,
             hidden_size=hidden_size,
@@ -86,11 +111,10 @@ class GRUAgentNetwork(AgentNetwork):
             group=group,
             observation_key=observation_key,
         )
-        self.action_value_key = action_value_key or (group, "action_value")
-        head = TensorDictModule(
+        super().__init__(
+            encoder,
             UtilityHead(hidden_size, n_actions, head_hidden),
-            in_keys=[encoder.out_key],
-            out_keys=[self.action_value_key],
+            n_actions=n_actions,
+            group=group,
+            action_value_key=action_value_key,
         )
-        super().__init__(encoder, head)
-        self.n_actions, self.group = n_actions, group

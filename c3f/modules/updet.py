@@ -21,7 +21,6 @@ import math
 from collections.abc import Mapping
 
 import torch
-from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
@@ -266,8 +265,7 @@ class UPDeTAgentNetwork(AgentNetwork):
         observation_key: NestedKey | None = None,
         action_value_key: NestedKey | None = None,
     ) -> None:
-        if not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1:
-            raise ValueError(f"n_actions={n_actions!r}; expected an int >= 1")
+        self.check_n_actions(n_actions)
         encoder = EntityTransformerEncoder(
             entities,
             observation_size,
@@ -278,11 +276,10 @@ class UPDeTAgentNetwork(AgentNetwork):
             group=group,
             observation_key=observation_key,
         )
-        self.action_value_key = action_value_key or (group, "action_value")
-        head = TensorDictModule(
+        super().__init__(
+            encoder,
             UPDeTQHead(encoder.entities, embed_dim, n_actions),
-            in_keys=[encoder.out_key],
-            out_keys=[self.action_value_key],
+            n_actions=n_actions,
+            group=group,
+            action_value_key=action_value_key,
         )
-        super().__init__(encoder, head)
-        self.n_actions, self.group = n_actions, group

@@ -274,6 +274,20 @@ class EpisodeTDLoss(LossModule):
         """The recurrent network run over the sequence (default: ``value_network``)."""
         return self.value_network
 
+    def _sequence_values(
+        self, td: TensorDictBase, params: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase]:
+        """:meth:`_values` on sequences ``[B, T]`` (time last) in the encoder's sequence mode. (LossModule's
+        metaclass also sets that mode for methods named "*loss", but a loss must not depend on a
+        method's name.)"""
+        if td.batch_dims < 2:
+            raise ValueError(
+                f"the input has batch size {tuple(td.batch_size)}; expected sequences [B, T] "
+                "(time last), e.g. whole episodes from a replay buffer"
+            )
+        with set_recurrent_mode(True):
+            return self._values(td, params)
+
     def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """Runs the network with ``params`` over the sequence, then (without gradient) one GRU step
         further on ``"next"``: the network's outputs at ``t`` and at ``t + 1``."""

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.modules import set_recurrent_mode
 
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
 from c3f.modules.maxplus import joint_q, max_plus
@@ -304,17 +303,9 @@ class DCGLoss(EpisodeTDLoss):
         the loss keeps. With ``target_params=None`` the bootstrap uses ``params`` (without gradient).
         :meth:`forward` is ``functional_loss(td, value_network_params, target_value_network_params)``.
         """
-        if tensordict.batch_dims < 2:
-            raise ValueError(
-                f"the input has batch size {tuple(tensordict.batch_size)}; expected sequences [B, T] "
-                "(time last), e.g. whole episodes from a replay buffer"
-            )
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
-        # Sequence mode for the encoder. (LossModule's metaclass also sets it for methods named
-        # "*loss", but the loss must not depend on a method's name.)
-        with set_recurrent_mode(True):
-            current, online_next = self._values(tensordict, params)
+        current, online_next = self._sequence_values(tensordict, params)
         q_taken = joint_q(
             current.get(keys.utilities),
             current.get(keys.payoffs),
@@ -328,8 +319,7 @@ class DCGLoss(EpisodeTDLoss):
         with torch.no_grad():
             target_next = online_next
             if target_params is not None:
-                with set_recurrent_mode(True):
-                    _, target_next = self._values(tensordict, target_params)
+                _, target_next = self._sequence_values(tensordict, target_params)
             next_td = tensordict.get("next")
             next_value = dcg_bootstrap_value(
                 online_next.get(keys.utilities),

@@ -22,7 +22,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import set_recurrent_mode
 
 from c3f.modules.agents import AgentNetwork
 from c3f.modules.mixers import QTranJointNetwork
@@ -160,15 +159,9 @@ class QTranLoss(EpisodeTDLoss):
     ) -> TensorDict:
         """The loss with explicit parameters (shaped like ``value_network_params``), differentiable
         with respect to ``params``; ``target_params=None`` bootstraps from ``params`` without gradient."""
-        if tensordict.batch_dims < 2:
-            raise ValueError(
-                f"the input has batch size {tuple(tensordict.batch_size)}; expected sequences [B, T] "
-                "(time last), e.g. whole episodes from a replay buffer"
-            )
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
-        with set_recurrent_mode(True):
-            current, online_next = self._values(tensordict, params)
+        current, online_next = self._sequence_values(tensordict, params)
         q, history = current.get(keys.action_value), current.get(keys.history)  # [B, T, N, A], [B, T, N, H]
         action, state = tensordict.get(keys.action), tensordict.get(keys.state)
         next_td = tensordict.get("next")
@@ -176,8 +169,7 @@ class QTranLoss(EpisodeTDLoss):
             target_next = online_next
             bootstrap_params = params if target_params is None else target_params
             if target_params is not None:
-                with set_recurrent_mode(True):
-                    _, target_next = self._values(tensordict, target_params)
+                _, target_next = self._sequence_values(tensordict, target_params)
             available = _unmask_padding(next_td.get(keys.action_mask, None), mask)
             _, next_greedy = self._greedy(online_next.get(keys.action_value), available)
             next_value, _ = self._joint(

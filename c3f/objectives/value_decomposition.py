@@ -23,7 +23,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import set_recurrent_mode
 
 from c3f.modules.agents import AgentNetwork
 from c3f.objectives.common import (
@@ -176,15 +175,9 @@ class ValueDecompositionLoss(EpisodeTDLoss):
     ) -> TensorDict:
         """The loss with explicit parameters (shaped like ``value_network_params``), differentiable
         with respect to ``params``; ``target_params=None`` bootstraps from ``params`` without gradient."""
-        if tensordict.batch_dims < 2:
-            raise ValueError(
-                f"the input has batch size {tuple(tensordict.batch_size)}; expected sequences [B, T] "
-                "(time last), e.g. whole episodes from a replay buffer"
-            )
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
-        with set_recurrent_mode(True):
-            current, online_next = self._values(tensordict, params)
+        current, online_next = self._sequence_values(tensordict, params)
         action = tensordict.get(keys.action)
         chosen = current.get(keys.action_value).gather(-1, action.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
         next_td = tensordict.get("next")
@@ -192,8 +185,7 @@ class ValueDecompositionLoss(EpisodeTDLoss):
             target_next = online_next
             bootstrap_params = params if target_params is None else target_params
             if target_params is not None:
-                with set_recurrent_mode(True):
-                    _, target_next = self._values(tensordict, target_params)
+                _, target_next = self._sequence_values(tensordict, target_params)
             next_q = online_next.get(keys.action_value)
             available = _unmask_padding(next_td.get(keys.action_mask, None), mask)
             if available is not None:
