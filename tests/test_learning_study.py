@@ -93,7 +93,7 @@ def test_tiny_anchor_run(tmp_path):
 
 def test_bad_flags_name_the_flag(tmp_path):
     for args, flag in [
-        (["--methods", "dcg,updet"], "--methods"),
+        (["--methods", "dcg,ppo"], "--methods"),
         (["--episodes", "30", "--eval-every", "20"], "--episodes"),
         (["--episodes", "30", "--eval-every", "15"], "--eval-every"),  # not a multiple of the poll
         (["--methods", "anchor-vdn", "--episodes", "30", "--eval-every", "10"], "--eval-every"),
