@@ -41,9 +41,8 @@ class WideSelfAttention(nn.Module):
     def __init__(self, embed_dim: int, heads: int) -> None:
         super().__init__()
         self.embed_dim, self.heads = embed_dim, heads
-        self.keys = nn.Linear(embed_dim, embed_dim * heads, bias=False)
-        self.queries = nn.Linear(embed_dim, embed_dim * heads, bias=False)
-        self.values = nn.Linear(embed_dim, embed_dim * heads, bias=False)
+        # queries, keys and values of every head in one matmul
+        self.qkv = nn.Linear(embed_dim, 3 * embed_dim * heads, bias=False)
         self.unify = nn.Linear(embed_dim * heads, embed_dim)
 
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -52,7 +51,7 @@ class WideSelfAttention(nn.Module):
         def split(t: torch.Tensor) -> torch.Tensor:  # [*B, K, h E] -> [*B, h, K, E]
             return t.unflatten(-1, (h, e)).transpose(-3, -2)
 
-        q, k, v = split(self.queries(x)), split(self.keys(x)), split(self.values(x))
+        q, k, v = (split(t) for t in self.qkv(x).chunk(3, dim=-1))
         scores = q @ k.transpose(-1, -2) / math.sqrt(e)  # [*B, h, K, K]
         if key_mask is not None:
             scores = scores.masked_fill(~key_mask.unsqueeze(-2).unsqueeze(-3), float("-inf"))
@@ -157,6 +156,13 @@ class EntityTransformerEncoder(RecurrentAgentEncoder):
         self.out = nn.Linear(embed_dim, embed_dim)  # UPDeT's "toprobs"
         self.n_tokens = sum(slots.count for slots in self.entities.values())
 
+    def _inputs(self, tensordict) -> torch.Tensor:
+        """Every step's tokens at once (they do not depend on the recurrent state, so a sequence
+        embeds them in one call instead of one per step), packed with their presence flags into
+        one tensor ``[*B, (T,) N, K * E + K]`` for :meth:`_step`."""
+        tokens, present = self._tokens(super()._inputs(tensordict))
+        return torch.cat([tokens.flatten(-2), present.to(tokens.dtype)], dim=-1)
+
     def _tokens(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x [*B, N, F (+ A)]`` -> tokens ``[*B, N, K, E]`` and their presence ``[*B, N, K]``."""
         tokens, present = [], []
@@ -175,7 +181,8 @@ class EntityTransformerEncoder(RecurrentAgentEncoder):
         return torch.cat(tokens, dim=-2), torch.cat(present, dim=-1)
 
     def _step(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        tokens, present = self._tokens(x)
+        k, e = self.n_tokens, self.hidden_size
+        tokens, present = x[..., : k * e].unflatten(-1, (k, e)), x[..., k * e :] > 0.5
         z = torch.cat([tokens, h.unsqueeze(-2)], dim=-2)  # the hidden token last
         mask = torch.cat([present, present.new_ones(present.shape[:-1] + (1,))], dim=-1)
         for block in self.blocks:

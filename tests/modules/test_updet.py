@@ -27,7 +27,7 @@ def test_wide_attention_is_the_loop_by_loop_formula():
 
 def _check_attention(attention, x, mask, e, h, k):
     out = attention(x, mask)
-    wq, wk, wv = (m.weight.view(h, e, e) for m in (attention.queries, attention.keys, attention.values))
+    wq, wk, wv = (w.view(h, e, e) for w in attention.qkv.weight.chunk(3, dim=0))
     for b in range(2):
         heads = []
         for head in range(h):
