@@ -11,7 +11,7 @@ meta-testing sub-task). A method is an algorithm of ``c3f.algorithms`` trained b
   sub-task alone, from a random init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;
 * the paper's baselines by sequential transfer (each meta-training sub-task in turn, each run
   initialising the next, then the same fine-tuning): ``DCG-transfer``, ``QMIX-transfer``,
-  ``QTRAN-transfer``, ``UPDeT-transfer`` (its transformer's token width is ``--hidden-size``), and
+  ``QTRAN-transfer``, ``UPDeT-transfer`` (its transformer's token width is ``--updet-width``), and
   ``VDN-transfer``, ``IQL-transfer``.
 
 The methods of one algorithm share its runs (one ``MetaLearner`` per sequence, algorithm and seed):
@@ -143,6 +143,9 @@ class Config:
     eval_episodes: int = 1  # greedy episodes per evaluation
     max_steps: int = 20  # episode length override for every task (0: the tasks' own, 100)
     hidden_size: int = 16  # GRU size of every algorithm's agents (paper: 64)
+    # UPDeT's token width (pymarl's UPDeT: 32): its cost grows with the square of it, times the
+    # number of tokens (17 per robot on task I), so it keeps the reference's width at paper scale.
+    updet_width: int = 16
     # The other settings are the ones the learning study chose (c3f.meta.presets, which says why),
     # the same for every algorithm; these flags are the budget-dependent ones.
     batch_episodes: int = 16  # episodes per gradient step
@@ -182,6 +185,7 @@ PAPER = dict(
     eval_episodes=5,
     max_steps=100,
     hidden_size=64,
+    updet_width=32,
     meta_batch_episodes=16,
     # The reference's 50k-step schedule would end after 500 episodes, past the 200 of a sub-task:
     # here epsilon reaches 0.05 after 50 episodes of each meta-training run and after 50 of the
@@ -274,11 +278,12 @@ def make_sequence(cfg: Config, sequence: int):
 
 def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Algorithm:
     """The algorithm ``name`` for the training runs, or (``fine_tune``) for the meta-test fine-tuning."""
+    width = cfg.updet_width if name == "updet" else cfg.hidden_size
     algorithm = make_algorithm(
         name,
         **{
             **navigation_q_learning_settings(),
-            "hidden_size": cfg.hidden_size,
+            "hidden_size": width,
             "eps_anneal_steps": cfg.eps_anneal_steps,
         },
     )
