@@ -13,3 +13,8 @@ $PY examples/learning_study.py --tasks 1x1,1x2,2x1,2x2,I,V --methods dcg,vdn-gra
 $PY examples/learning_study.py --tasks 2x2,I,V --methods dcg,dcg-gru128,anchor-vdn,vdn-graph --episodes 200 --jobs 2 --outdir $OUT --report step5_gru128_200
 # Checkpoints written before episodes_per_poll was recorded are not resumed: a fresh outdir for 1000 episodes.
 $PY examples/learning_study.py --tasks 2x2 --methods dcg --seeds 0 --episodes 1000 --jobs 2 --outdir runs/learning_study_2x2_1000 --report step6_2x2_seed0_1000
+# Session 3 (a fresh machine: the earlier runs were gone): task V to 1000 episodes with the defaults.
+$PY examples/learning_study.py --tasks V --methods dcg,anchor-vdn --episodes 1000 --jobs 2 --outdir $OUT --report step7_V_1000
+# The baselines of c3f.algorithms on 2x2 (UPDeT at its reference width 32: see docs/algorithms.md).
+$PY examples/learning_study.py --tasks 2x2 --methods iql,vdn,qmix,qtran --episodes 200 --jobs 2 --outdir runs/learning_study_baselines --report baselines_2x2_200
+$PY examples/learning_study.py --tasks 2x2 --methods updet --hidden-size 32 --episodes 200 --jobs 2 --outdir runs/learning_study_updet32 --report updet32_2x2_200
