@@ -226,13 +226,16 @@ def fake_episodes(
 
 @torch.no_grad()
 def stepwise_agent_outputs(agents, td: TensorDict) -> dict[str, torch.Tensor]:
-    """A :class:`~c3f.modules.GRUAgentNetwork` run one acting step at a time over ``td`` ``[B, T]``
-    (one episode per row, from a zero state): ``q``, ``history`` at every step and ``next_q``,
-    ``next_history`` at every step's next observation (one GRU step further from ``history``).
-    An oracle for the sequence-mode losses, with the network's current parameters."""
+    """An agent network (:class:`~c3f.modules.agents.AgentNetwork`: GRU or UPDeT agents) run one
+    acting step at a time over ``td`` ``[B, T]`` (one episode per row, from a zero state): ``q``,
+    ``history`` (the encoder's output) at every step and ``next_q``, ``next_history`` at every
+    step's next observation (one step further from the state after that step). An oracle for the
+    sequence-mode losses, with the network's current parameters."""
     from torchrl.modules import set_recurrent_mode
 
     b, t, n = td["agents", "observation"].shape[:3]
+    hidden_key = agents.encoder.hidden_key
+    next_state = (hidden_key,) if isinstance(hidden_key, str) else tuple(hidden_key)
     out: dict[str, list] = {"q": [], "history": [], "next_q": [], "next_history": []}
     h = torch.zeros(b, n, agents.encoder.hidden_size)
     with set_recurrent_mode(False):
@@ -248,7 +251,7 @@ def stepwise_agent_outputs(agents, td: TensorDict) -> dict[str, torch.Tensor]:
                 )
                 result = agents(entry)
                 out[prefix + "q"].append(result["agents", "action_value"])
-                out[prefix + "history"].append(result["agents", "history"])
+                out[prefix + "history"].append(result[agents.encoder.out_key])
                 if not prefix:
-                    h = result["agents", "history"]
+                    h = result.get(("next", *next_state))
     return {k: torch.stack(v, 1) for k, v in out.items()}

@@ -1,5 +1,5 @@
-"""ValueDecompositionLoss (IQL / VDN / QMIX) against an oracle written step by step from the
-definitions: the agents run one GRU step at a time (acting mode), the double-Q bootstrap and the
+"""ValueDecompositionLoss (IQL / VDN / QMIX; GRU and UPDeT agents) against an oracle written step by
+step from the definitions: the agents run one step at a time (acting mode), the double-Q bootstrap and the
 mixers are computed by hand, the TD target by the textbook formula."""
 
 import pytest
@@ -7,8 +7,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
+from c3f.envs.conventions import EntitySlots
 from c3f.modules.agents import GRUAgentNetwork
 from c3f.modules.mixers import QMixer, SumMixer
+from c3f.modules.updet import UPDeTAgentNetwork
 from c3f.objectives import ValueDecompositionLoss, ValueDecompositionNetwork
 from c3f.testing import fake_episodes, stepwise_agent_outputs
 
@@ -20,9 +22,16 @@ def episodes(seed: int = 0, pad_from: int | None = None) -> TensorDict:
     return fake_episodes(B, T, N, A, F, S, seed=seed, pad_from=pad_from)
 
 
-def make_loss(mixer: str, seed: int = 0) -> ValueDecompositionLoss:
+def make_agents(kind: str):
+    if kind == "updet":  # two entity kinds in F = 4 features: the agent itself and one other
+        entities = {"self": EntitySlots(0, 1, 2), "other": EntitySlots(2, 1, 2, presence=0)}
+        return UPDeTAgentNetwork(entities, F, A, embed_dim=8, heads=2, depth=1)
+    return GRUAgentNetwork(F, A, hidden_size=8)
+
+
+def make_loss(mixer: str, seed: int = 0, agents: str = "gru") -> ValueDecompositionLoss:
     torch.manual_seed(seed)
-    agents = GRUAgentNetwork(F, A, hidden_size=8)
+    agents = make_agents(agents)
     module = {"iql": None, "vdn": SumMixer(), "qmix": QMixer(N, S, embed_dim=5, hypernet_embed=7)}[mixer]
     loss = ValueDecompositionLoss(ValueDecompositionNetwork(agents, module))
     loss.make_value_estimator(gamma=GAMMA)
@@ -74,10 +83,11 @@ def oracle(loss: ValueDecompositionLoss, td: TensorDict, mixer: str) -> torch.Te
     return (((q_tot - y) ** 2) * mask).sum() / mask.sum()
 
 
+@pytest.mark.parametrize("agents", ["gru", "updet"])
 @pytest.mark.parametrize("mixer", ["iql", "vdn", "qmix"])
 @pytest.mark.parametrize("pad_from", [None, 3])
-def test_loss_equals_stepwise_oracle(mixer, pad_from):
-    loss = make_loss(mixer)
+def test_loss_equals_stepwise_oracle(mixer, pad_from, agents):
+    loss = make_loss(mixer, agents=agents)
     td = episodes(pad_from=pad_from)
     out = loss(td)
     torch.testing.assert_close(out["loss"], oracle(loss, td, mixer), rtol=1e-5, atol=1e-6)
