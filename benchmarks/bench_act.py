@@ -50,7 +50,7 @@ from c3f.envs import task_sequence
 from c3f.meta import SubTaskTrainer, TrainerConfig
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config
 
-WARM_UP = 31  # episodes before the buffer holds batch_episodes = 32
+WARM_UP = 31  # episodes before the reference's buffer holds batch_episodes = 32
 
 
 def random_policy_episode_s(task, episodes: int) -> float:
@@ -105,7 +105,12 @@ def episode_s(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=48, help="episodes per run (>= 33)")
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=48,
+        help="episodes per run (>= 33 with the reference settings, >= 20 with the chosen ones alone)",
+    )
     parser.add_argument("--settings", default="reference,chosen", help="comma-separated: reference, chosen")
     parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
     parser.add_argument(
@@ -117,8 +122,7 @@ def main() -> None:
         parser.error(
             f"--algorithms {args.algorithms!r}; expected comma-separated names from {', '.join(ALGORITHMS)}"
         )
-    if args.episodes <= WARM_UP + 1:
-        parser.error(f"--episodes {args.episodes}; expected >= {WARM_UP + 2} (updates start at episode 32)")
+
     try:
         thread_counts = [int(t) for t in args.threads.split(",")]
     except ValueError:
@@ -128,6 +132,11 @@ def main() -> None:
     chosen = [s for s in args.settings.split(",") if s]
     if not chosen or any(s not in ("reference", "chosen") for s in chosen):
         parser.error(f"--settings {args.settings!r}; expected comma-separated names from reference, chosen")
+    # updates start once a batch is stored: episode 32 for the reference's settings, 16 for the chosen
+    # ones (whose polls of 10 episodes need two polls to get there)
+    minimum = WARM_UP + 2 if "reference" in chosen else 20
+    if args.episodes < minimum:
+        parser.error(f"--episodes {args.episodes}; expected >= {minimum} for --settings {args.settings}")
     tasks = task_sequence("navigation", 1).train_tasks
     rows, ratios = [], []
     for threads in thread_counts:
