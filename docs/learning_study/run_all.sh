@@ -18,3 +18,5 @@ $PY examples/learning_study.py --tasks V --methods dcg,anchor-vdn --episodes 100
 # The baselines of c3f.algorithms on 2x2 (UPDeT at its reference width 32: see docs/algorithms.md).
 $PY examples/learning_study.py --tasks 2x2 --methods iql,vdn,qmix,qtran --episodes 200 --jobs 2 --outdir runs/learning_study_baselines --report baselines_2x2_200
 $PY examples/learning_study.py --tasks 2x2 --methods updet --hidden-size 32 --episodes 200 --jobs 2 --outdir runs/learning_study_updet32 --report updet32_2x2_200
+# GRU 128 to 1000 episodes on I and V (seeds 0-1: CPU time).
+$PY examples/learning_study.py --tasks I,V --methods dcg-gru128 --seeds 0,1 --episodes 1000 --jobs 2 --outdir $OUT --report step8_gru128_1000
