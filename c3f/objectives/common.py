@@ -288,6 +288,15 @@ class EpisodeTDLoss(LossModule):
         with set_recurrent_mode(True):
             return self._values(td, params)
 
+    def _target_next(
+        self, td: TensorDictBase, online_next: TensorDictBase, target_params: TensorDictBase | None
+    ) -> TensorDictBase:
+        """The network's outputs at ``t + 1`` for the bootstrap: the target parameters', or
+        ``online_next`` (the online ones') when there are none."""
+        if target_params is None:
+            return online_next
+        return self._sequence_values(td, target_params)[1]
+
     def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """Runs the network with ``params`` over the sequence, then (without gradient) one GRU step
         further on ``"next"``: the network's outputs at ``t`` and at ``t + 1``."""

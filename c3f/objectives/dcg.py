@@ -317,9 +317,7 @@ class DCGLoss(EpisodeTDLoss):
             q_taken = q_taken + current.get(keys.state_value).squeeze(-1)
 
         with torch.no_grad():
-            target_next = online_next
-            if target_params is not None:
-                _, target_next = self._sequence_values(tensordict, target_params)
+            target_next = self._target_next(tensordict, online_next, target_params)
             next_td = tensordict.get("next")
             next_value = dcg_bootstrap_value(
                 online_next.get(keys.utilities),

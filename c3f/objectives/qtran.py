@@ -166,10 +166,8 @@ class QTranLoss(EpisodeTDLoss):
         action, state = tensordict.get(keys.action), tensordict.get(keys.state)
         next_td = tensordict.get("next")
         with torch.no_grad():
-            target_next = online_next
+            target_next = self._target_next(tensordict, online_next, target_params)
             bootstrap_params = params if target_params is None else target_params
-            if target_params is not None:
-                _, target_next = self._sequence_values(tensordict, target_params)
             available = _unmask_padding(next_td.get(keys.action_mask, None), mask)
             _, next_greedy = self._greedy(online_next.get(keys.action_value), available)
             next_value, _ = self._joint(

@@ -182,10 +182,8 @@ class ValueDecompositionLoss(EpisodeTDLoss):
         chosen = current.get(keys.action_value).gather(-1, action.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
         next_td = tensordict.get("next")
         with torch.no_grad():
-            target_next = online_next
+            target_next = self._target_next(tensordict, online_next, target_params)
             bootstrap_params = params if target_params is None else target_params
-            if target_params is not None:
-                _, target_next = self._sequence_values(tensordict, target_params)
             next_q = online_next.get(keys.action_value)
             available = _unmask_padding(next_td.get(keys.action_mask, None), mask)
             if available is not None:
