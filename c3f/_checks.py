@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Callable
 from typing import Any
 
 
@@ -28,3 +29,23 @@ def positive_int(name: str, value: Any) -> int:
     """``value`` as an int, if it is an int >= 1."""
     check(name, value, is_int(value) and value >= 1, "an int >= 1")
     return int(value)
+
+
+#: The value kinds :func:`check_fields` knows: a predicate and how the error message names it.
+FIELD_KINDS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "positive_int": (lambda v: is_int(v) and v >= 1, "an int >= 1"),
+    "positive_real": (lambda v: is_real(v) and v > 0, "a finite float > 0"),
+    "nonnegative_real": (lambda v: is_real(v) and v >= 0, "a finite float >= 0"),
+    "unit_interval": (lambda v: is_real(v) and 0 <= v <= 1, "a float in [0, 1]"),
+    "real": (is_real, "a finite float"),
+    "bool": (lambda v: isinstance(v, bool), "a bool"),
+}
+
+
+def check_fields(config: Any, kind: str, *names: str) -> None:
+    """Checks the attributes ``names`` of ``config`` (a config dataclass) against one of
+    :data:`FIELD_KINDS`, with :func:`check`'s message for the first that fails."""
+    ok, expected = FIELD_KINDS[kind]
+    for name in names:
+        value = getattr(config, name)
+        check(name, value, ok(value), expected)

@@ -63,7 +63,7 @@ from torchrl.modules import EGreedyModule, MultiAgentMLP, QMixer, QValueModule, 
 from torchrl.objectives import DQNLoss, SoftUpdate, ValueEstimators
 from torchrl.objectives.multiagent import QMixerLoss
 
-from c3f._checks import check, is_int, is_real
+from c3f._checks import check, check_fields, is_int, is_real
 from c3f.envs.conventions import env_sizes, episode_limit
 
 __all__ = [
@@ -163,7 +163,9 @@ class VDNAnchorConfig:
             self.loss_function in LOSS_FUNCTIONS,
             f"one of {LOSS_FUNCTIONS}",
         )
-        for name in (
+        check_fields(
+            self,
+            "positive_int",
             "hidden_size",
             "depth",
             "mixing_embed_dim",
@@ -173,22 +175,16 @@ class VDNAnchorConfig:
             "batch_size",
             "updates_per_batch",
             "eps_anneal_frames",
-        ):
-            value = getattr(self, name)
-            check(name, value, is_int(value) and value >= 1, "an int >= 1")
-        for name in ("lr", "reward_scale"):
-            value = getattr(self, name)
-            check(name, value, is_real(value) and value > 0, "a finite float > 0")
-        check("reward_loc", self.reward_loc, is_real(self.reward_loc), "a finite float")
+        )
+        check_fields(self, "positive_real", "lr", "reward_scale")
+        check_fields(self, "real", "reward_loc")
         check(
             "max_grad_norm",
             self.max_grad_norm,
             self.max_grad_norm is None or (is_real(self.max_grad_norm) and self.max_grad_norm > 0),
             "None or a finite float > 0",
         )
-        for name in ("gamma", "eps_start", "eps_end"):
-            value = getattr(self, name)
-            check(name, value, is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
+        check_fields(self, "unit_interval", "gamma", "eps_start", "eps_end")
         check("tau", self.tau, is_real(self.tau) and 0 < self.tau <= 1, "a float in (0, 1]")
         if self.eps_end > self.eps_start:
             raise ValueError(f"eps_end={self.eps_end!r}; expected <= eps_start={self.eps_start!r}")

@@ -27,7 +27,7 @@ from torchrl.envs import EnvBase, StepCounter, Transform
 from torchrl.modules import EGreedyModule
 from torchrl.objectives import LossModule, ValueEstimators
 
-from c3f._checks import check, is_int, is_real
+from c3f._checks import check, check_fields, is_real
 from c3f.envs.conventions import env_sizes
 from c3f.modules.actors import EpsilonGreedyActor
 
@@ -100,13 +100,9 @@ class QLearningConfig(AlgorithmConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("hidden_size", "n_steps", "eps_anneal_steps"):
-            value = getattr(self, name)
-            check(name, value, is_int(value) and value >= 1, "an int >= 1")
-        check("last_action", self.last_action, isinstance(self.last_action, bool), "a bool")
-        for name in ("lr", "optim_eps"):
-            value = getattr(self, name)
-            check(name, value, is_real(value) and value > 0, "a finite float > 0")
+        check_fields(self, "positive_int", "hidden_size", "n_steps", "eps_anneal_steps")
+        check_fields(self, "bool", "last_action")
+        check_fields(self, "positive_real", "lr", "optim_eps")
         check("optimizer", self.optimizer, self.optimizer in OPTIMIZERS, f"one of {OPTIMIZERS}")
         check(
             "value_estimator",
@@ -114,9 +110,7 @@ class QLearningConfig(AlgorithmConfig):
             self.value_estimator in VALUE_ESTIMATORS,
             f"one of {VALUE_ESTIMATORS}",
         )
-        for name in ("optim_alpha", "eps_start", "eps_end", "td_lambda"):
-            value = getattr(self, name)
-            check(name, value, is_real(value) and 0 <= value <= 1, "a float in [0, 1]")
+        check_fields(self, "unit_interval", "optim_alpha", "eps_start", "eps_end", "td_lambda")
 
 
 @dataclass

@@ -7,7 +7,7 @@ from typing import Any
 
 from torchrl.envs import EnvBase
 
-from c3f._checks import check, is_int
+from c3f._checks import check, check_fields, is_int
 from c3f.algorithms.common import QLearningAlgorithm, QLearningConfig
 from c3f.modules.actors import DCGActor
 from c3f.modules.graph import CoordinationGraph
@@ -61,10 +61,8 @@ class DCGConfig(QLearningConfig):
             self.rank is None or (is_int(self.rank) and self.rank >= 1),
             "None or an int >= 1",
         )
-        for name in ("use_adjacency", "state_value"):
-            check(name, getattr(self, name), isinstance(getattr(self, name), bool), "a bool")
-        value = self.max_plus_iterations
-        check("max_plus_iterations", value, is_int(value) and value >= 1, "an int >= 1")
+        check_fields(self, "bool", "use_adjacency", "state_value")
+        check_fields(self, "positive_int", "max_plus_iterations")
         check("graph", self.graph, self.graph in GRAPHS, f"one of {GRAPHS}")
 
 

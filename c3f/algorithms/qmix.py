@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from torchrl.envs import EnvBase
 
-from c3f._checks import check, is_int
+from c3f._checks import check, check_fields
 from c3f.algorithms.common import QLearningConfig
 from c3f.algorithms.value_decomposition import ValueDecompositionAlgorithm
 from c3f.modules.mixers import QMixer
@@ -30,9 +30,7 @@ class QMIXConfig(QLearningConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("mixing_embed_dim", "hypernet_embed"):
-            value = getattr(self, name)
-            check(name, value, is_int(value) and value >= 1, "an int >= 1")
+        check_fields(self, "positive_int", "mixing_embed_dim", "hypernet_embed")
         check("hypernet_layers", self.hypernet_layers, self.hypernet_layers in (1, 2), "1 or 2")
 
 

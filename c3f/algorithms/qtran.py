@@ -7,7 +7,7 @@ from typing import Any
 
 from torchrl.envs import EnvBase
 
-from c3f._checks import check, is_int, is_real
+from c3f._checks import check_fields
 from c3f.algorithms.common import QLearningAlgorithm, QLearningConfig
 from c3f.modules.actors import EpsilonGreedyActor, GreedyActionSelector
 from c3f.modules.agents import GRUAgentNetwork
@@ -33,11 +33,8 @@ class QTRANConfig(QLearningConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        value = self.mixing_embed_dim
-        check("mixing_embed_dim", value, is_int(value) and value >= 1, "an int >= 1")
-        for name in ("opt_weight", "nopt_weight"):
-            value = getattr(self, name)
-            check(name, value, is_real(value) and value >= 0, "a finite float >= 0")
+        check_fields(self, "positive_int", "mixing_embed_dim")
+        check_fields(self, "nonnegative_real", "opt_weight", "nopt_weight")
 
 
 class QTRAN(QLearningAlgorithm):

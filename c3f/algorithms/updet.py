@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from torch import nn
 from torchrl.envs import EnvBase
 
-from c3f._checks import check, is_int
+from c3f._checks import check, check_fields
 from c3f.algorithms.qmix import QMIX, QMIXConfig
 from c3f.envs.conventions import observation_entities
 from c3f.modules.mixers import SumMixer
@@ -36,9 +36,7 @@ class UPDeTConfig(QMIXConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("heads", "depth"):
-            value = getattr(self, name)
-            check(name, value, is_int(value) and value >= 1, "an int >= 1")
+        check_fields(self, "positive_int", "heads", "depth")
         check("mixer", self.mixer, self.mixer in ("qmix", "vdn"), "'qmix' or 'vdn'")
 
 

@@ -45,7 +45,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 from torchrl.envs import EnvBase, ExplorationType
 from torchrl.objectives import HardUpdate, SoftUpdate
 
-from c3f._checks import check, is_int, is_real
+from c3f._checks import check, check_fields, is_int, is_real
 from c3f.algorithms.common import Algorithm, Components
 from c3f.envs.conventions import env_sizes
 from c3f.envs.conventions import episode_limit as find_episode_limit
@@ -128,20 +128,18 @@ class TrainerConfig:
     potential_shaping: float = 0.0
 
     def __post_init__(self) -> None:
-        names = ("batch_episodes", "buffer_episodes", "target_update_episodes", "episodes_per_poll")
-        for name in (*names, "updates_per_episode"):
-            value = getattr(self, name)
-            check(name, value, is_int(value) and value >= 1, "an int >= 1")
-        for name in ("grad_clip", "reward_scale"):
-            value = getattr(self, name)
-            check(name, value, is_real(value) and value > 0, "a finite float > 0")
-        check("reward_loc", self.reward_loc, is_real(self.reward_loc), "a finite float")
-        check(
-            "potential_shaping",
-            self.potential_shaping,
-            is_real(self.potential_shaping) and self.potential_shaping >= 0,
-            "a finite float >= 0",
+        check_fields(
+            self,
+            "positive_int",
+            "batch_episodes",
+            "buffer_episodes",
+            "target_update_episodes",
+            "episodes_per_poll",
+            "updates_per_episode",
         )
+        check_fields(self, "positive_real", "grad_clip", "reward_scale")
+        check_fields(self, "real", "reward_loc")
+        check_fields(self, "nonnegative_real", "potential_shaping")
         check(
             "polyak_tau",
             self.polyak_tau,
