@@ -10,6 +10,7 @@ estimator (TD(0), n-step, TD(lambda)) as ``next_value``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -169,6 +170,15 @@ def _unmask_padding(action_mask: torch.Tensor | None, mask: torch.Tensor | None)
     return action_mask | ~mask[..., None, None]
 
 
+class Bootstrap(NamedTuple):
+    """The parts of a TD target at ``t + 1`` (:meth:`EpisodeTDLoss._bootstrap`)."""
+
+    params: TensorDictBase  # the bootstrap network's parameters: the target ones, or the online ones
+    online: TensorDictBase  # the online network's outputs at t + 1 (double Q: they pick the action)
+    target: TensorDictBase  # the bootstrap network's outputs at t + 1 (they value it)
+    available: torch.Tensor | None  # the actions available at t + 1, padding steps unmasked
+
+
 @dataclass
 class EpisodeLossKeys:
     """The keys every episode TD loss reads (its ``_AcceptedKeys`` add their network's outputs).
@@ -288,14 +298,25 @@ class EpisodeTDLoss(LossModule):
         with set_recurrent_mode(True):
             return self._values(td, params)
 
-    def _target_next(
-        self, td: TensorDictBase, online_next: TensorDictBase, target_params: TensorDictBase | None
-    ) -> TensorDictBase:
-        """The network's outputs at ``t + 1`` for the bootstrap: the target parameters', or
-        ``online_next`` (the online ones') when there are none."""
-        if target_params is None:
-            return online_next
-        return self._sequence_values(td, target_params)[1]
+    def _bootstrap(
+        self,
+        td: TensorDictBase,
+        online_next: TensorDictBase,
+        params: TensorDictBase,
+        target_params: TensorDictBase | None,
+    ) -> Bootstrap:
+        """What the TD target at ``t + 1`` is built from (no gradient): the bootstrap parameters (the
+        target ones, or ``params`` when there are none), the online and the bootstrap network's
+        outputs, and the actions available (padding steps unmasked)."""
+        with torch.no_grad():
+            if target_params is None:
+                bootstrap_params, target_next = params, online_next
+            else:
+                bootstrap_params, target_next = target_params, self._sequence_values(td, target_params)[1]
+        available = _unmask_padding(
+            td.get("next").get(self.tensor_keys.action_mask, None), td.get(self.tensor_keys.mask, None)
+        )
+        return Bootstrap(bootstrap_params, online_next, target_next, available)
 
     def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """Runs the network with ``params`` over the sequence, then (without gradient) one GRU step
@@ -310,6 +331,21 @@ class EpisodeTDLoss(LossModule):
             with torch.no_grad(), set_recurrent_mode(False):
                 nxt = network(current.get("next").exclude("is_init"))
         return current, nxt
+
+    def functional_loss(
+        self,
+        tensordict: TensorDictBase,
+        params: TensorDictBase,
+        target_params: TensorDictBase | None = None,
+    ) -> TensorDict:
+        """The loss with explicit network parameters, differentiable with respect to ``params``.
+
+        ``params`` (and ``target_params``) are TensorDicts shaped like ``value_network_params``, e.g.
+        MAML's adapted parameters ``theta' = theta - alpha * grad``, whose graph back to ``theta``
+        the loss keeps. With ``target_params=None`` the bootstrap uses ``params`` (without gradient).
+        :meth:`forward` is ``functional_loss(td, value_network_params, target_value_network_params)``.
+        """
+        raise NotImplementedError
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

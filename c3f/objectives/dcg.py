@@ -296,13 +296,6 @@ class DCGLoss(EpisodeTDLoss):
         params: TensorDictBase,
         target_params: TensorDictBase | None = None,
     ) -> TensorDict:
-        """The loss with explicit network parameters, differentiable with respect to ``params``.
-
-        ``params`` (and ``target_params``) are TensorDicts shaped like ``value_network_params``, e.g.
-        MAML's adapted parameters ``theta' = theta - alpha * grad``, whose graph back to ``theta``
-        the loss keeps. With ``target_params=None`` the bootstrap uses ``params`` (without gradient).
-        :meth:`forward` is ``functional_loss(td, value_network_params, target_value_network_params)``.
-        """
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
         current, online_next = self._sequence_values(tensordict, params)
@@ -316,18 +309,17 @@ class DCGLoss(EpisodeTDLoss):
         if self._state_value:
             q_taken = q_taken + current.get(keys.state_value).squeeze(-1)
 
+        bootstrap = self._bootstrap(tensordict, online_next, params, target_params)
         with torch.no_grad():
-            target_next = self._target_next(tensordict, online_next, target_params)
-            next_td = tensordict.get("next")
             next_value = dcg_bootstrap_value(
-                online_next.get(keys.utilities),
-                online_next.get(keys.payoffs),
-                target_next.get(keys.utilities),
-                target_next.get(keys.payoffs),
+                bootstrap.online.get(keys.utilities),
+                bootstrap.online.get(keys.payoffs),
+                bootstrap.target.get(keys.utilities),
+                bootstrap.target.get(keys.payoffs),
                 self.graph,
-                _unmask_padding(next_td.get(keys.action_mask, None), mask),
-                self._edge_mask(next_td),
-                target_next.get(keys.state_value) if self._state_value else None,
+                bootstrap.available,
+                self._edge_mask(tensordict.get("next")),
+                bootstrap.target.get(keys.state_value) if self._state_value else None,
                 **self.max_plus_kwargs,
             )
             target = self.td_target(tensordict, next_value)

@@ -157,21 +157,17 @@ class QTranLoss(EpisodeTDLoss):
         params: TensorDictBase,
         target_params: TensorDictBase | None = None,
     ) -> TensorDict:
-        """The loss with explicit parameters (shaped like ``value_network_params``), differentiable
-        with respect to ``params``; ``target_params=None`` bootstraps from ``params`` without gradient."""
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
         current, online_next = self._sequence_values(tensordict, params)
         q, history = current.get(keys.action_value), current.get(keys.history)  # [B, T, N, A], [B, T, N, H]
         action, state = tensordict.get(keys.action), tensordict.get(keys.state)
         next_td = tensordict.get("next")
+        bootstrap = self._bootstrap(tensordict, online_next, params, target_params)
         with torch.no_grad():
-            target_next = self._target_next(tensordict, online_next, target_params)
-            bootstrap_params = params if target_params is None else target_params
-            available = _unmask_padding(next_td.get(keys.action_mask, None), mask)
-            _, next_greedy = self._greedy(online_next.get(keys.action_value), available)
+            _, next_greedy = self._greedy(bootstrap.online.get(keys.action_value), bootstrap.available)
             next_value, _ = self._joint(
-                bootstrap_params, next_td.get(keys.state), target_next.get(keys.history), next_greedy
+                bootstrap.params, next_td.get(keys.state), bootstrap.target.get(keys.history), next_greedy
             )
             target = self.td_target(tensordict, next_value)
 

@@ -30,7 +30,6 @@ from c3f.objectives.common import (
     EpisodeLossKeys,
     EpisodeTDLoss,
     _tuple,
-    _unmask_padding,
     masked_td_loss,
     td_summary,
 )
@@ -173,29 +172,25 @@ class ValueDecompositionLoss(EpisodeTDLoss):
         params: TensorDictBase,
         target_params: TensorDictBase | None = None,
     ) -> TensorDict:
-        """The loss with explicit parameters (shaped like ``value_network_params``), differentiable
-        with respect to ``params``; ``target_params=None`` bootstraps from ``params`` without gradient."""
         keys = self.tensor_keys
         mask = tensordict.get(keys.mask, None)
         current, online_next = self._sequence_values(tensordict, params)
         action = tensordict.get(keys.action)
         chosen = current.get(keys.action_value).gather(-1, action.unsqueeze(-1)).squeeze(-1)  # [B, T, N]
         next_td = tensordict.get("next")
+        bootstrap = self._bootstrap(tensordict, online_next, params, target_params)
         with torch.no_grad():
-            target_next = self._target_next(tensordict, online_next, target_params)
-            bootstrap_params = params if target_params is None else target_params
-            next_q = online_next.get(keys.action_value)
-            available = _unmask_padding(next_td.get(keys.action_mask, None), mask)
-            if available is not None:
-                next_q = next_q.masked_fill(~available, float("-inf"))
+            next_q = bootstrap.online.get(keys.action_value)
+            if bootstrap.available is not None:
+                next_q = next_q.masked_fill(~bootstrap.available, float("-inf"))
             a_star = next_q.argmax(-1, keepdim=True)
-            next_values = target_next.get(keys.action_value).gather(-1, a_star).squeeze(-1)  # [B, T, N]
+            next_values = bootstrap.target.get(keys.action_value).gather(-1, a_star).squeeze(-1)  # [B, T, N]
         if self._mixes:
             state = tensordict.get(keys.state) if self._needs_state else None
             q_taken = self._mix(params, chosen, state)  # [B, T]
             with torch.no_grad():
                 next_state = next_td.get(keys.state) if self._needs_state else None
-                next_value = self._mix(bootstrap_params, next_values, next_state)
+                next_value = self._mix(bootstrap.params, next_values, next_state)
                 target = self.td_target(tensordict, next_value)
             loss = masked_td_loss(q_taken, target, mask, self.loss_function)
             return td_summary(q_taken, target, mask, loss)
