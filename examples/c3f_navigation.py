@@ -85,6 +85,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
+from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
@@ -242,6 +243,14 @@ def parse_config(argv: list[str] | None = None) -> Config:
             )
     if not 0 <= cfg.fine_tune_eps_start <= 1:
         parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
+    # MAML and FOMAML draw support + query batches of distinct episodes from each run's replay
+    gradient_modes = [m for m in method_list(cfg) if m in METHODS and METHODS[m].mode in ("maml", "fomaml")]
+    if gradient_modes and 2 * cfg.meta_batch_episodes > cfg.meta_train_episodes:
+        parser.error(
+            f"--meta-batch-episodes {cfg.meta_batch_episodes}; expected at most half of "
+            f"--meta-train-episodes {cfg.meta_train_episodes} for {', '.join(gradient_modes)} "
+            "(support + query batches of distinct episodes)"
+        )
     return cfg
 
 
@@ -554,6 +563,7 @@ def plot_fig4(cfg: Config, result: dict, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    quiet_third_party_logs()
     cfg = parse_config(argv)
     torch.set_num_threads(cfg.threads)
     outdir = Path(cfg.outdir)

@@ -31,6 +31,7 @@ from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDic
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.objectives import HardUpdate
 
+from c3f.console import quiet_third_party_logs
 from c3f.envs import make_task
 from c3f.modules import CoordinationGraph, DCGActor, DCGValueNetwork, joint_q
 from c3f.objectives import DCGLoss
@@ -115,6 +116,7 @@ def train(cfg: Config, graph: CoordinationGraph) -> tuple[tuple[int, ...], float
 
 
 def main() -> None:
+    quiet_third_party_logs()
     cfg = parse_config()
     torch.set_num_threads(cfg.threads)
     payoff = make_task("matrix", "climbing").config.payoff

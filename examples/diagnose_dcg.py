@@ -33,6 +33,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ValueEstimators
 
 from c3f.algorithms import DCG, DCGConfig
+from c3f.console import quiet_third_party_logs
 from c3f.envs import make_task
 from c3f.envs.navigation.policies import GreedyAssignmentPolicy, reference_returns
 from c3f.evaluation import normalised_score
@@ -154,6 +155,7 @@ def overestimation(algorithm: DCG, trainer_config: TrainerConfig, state: dict, t
 
 
 def main() -> None:
+    quiet_third_party_logs()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="1x1")
     parser.add_argument("--variants", default="before,target10,target10_shaping,fast")

@@ -64,6 +64,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 
 from c3f.algorithms import DCG, Algorithm, DCGConfig, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_return, train_anchor  # noqa: E402
+from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import make_task  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
@@ -430,6 +431,7 @@ def plot_trajectories(cfg: Config, task_name: str, seed: int, path: Path) -> Non
 
 
 def main(argv: list[str] | None = None) -> None:
+    quiet_third_party_logs()
     cfg = parse_config(argv)
     torch.set_num_threads(cfg.threads)
     outdir = Path(cfg.outdir)

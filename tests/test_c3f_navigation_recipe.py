@@ -63,6 +63,11 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
     assert "return @ ep 1" in md and "return @ ep 3" in md  # ~1/3, 2/3, 3/3 of 3 episodes
     assert "collapses to the point" in md  # one seed
     assert md.splitlines()[0] in result.stdout  # the table is printed
+    # quiet, useful output: no third-party INFO lines; off a terminal, plain progress lines
+    output = result.stdout + result.stderr
+    assert "[INFO]" not in output and "Initialized LazyTensorStorage" not in output, output[-2000:]
+    assert "\r" not in result.stderr
+    assert "dcg seq1 seed0 meta-test IV: 3/3 (100%)" in result.stderr, result.stderr[-2000:]
 
     with open(tmp_path / "table.csv", newline="") as f:
         rows = list(csv.reader(f))
@@ -163,6 +168,10 @@ def _recipe():
         (
             ["--meta-train-episodes", "25"],
             "--meta-train-episodes 25; expected a multiple of --episodes-per-poll 10",
+        ),
+        (
+            ["--meta-train-episodes", "10", "--meta-batch-episodes", "8"],
+            "--meta-batch-episodes 8; expected at most half of --meta-train-episodes 10 for C3F",
         ),
     ],
 )

@@ -46,6 +46,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from c3f._checks import is_int, is_real, positive_int
 from c3f.algorithms.common import Algorithm
+from c3f.console import progress_bar
 from c3f.envs.conventions import env_sizes, episode_limit
 from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
 from c3f.meta.training import (
@@ -97,11 +98,12 @@ def _progress_callback(bar: Any) -> Callable[[int, dict[str, float]], None]:
     """An ``on_episode`` hook that moves ``bar`` to the episode and shows return, epsilon, loss."""
 
     def update(episode: int, row: dict[str, float]) -> None:
-        bar.update(episode + 1 - bar.n)
+        # postfix first: a LogProgress prints its line in update(), with this episode's values
         bar.set_postfix(
             {"return": f"{row['return']:.2f}", "eps": f"{row['epsilon']:.3f}", "loss": f"{row['loss']:.4g}"},
             refresh=False,
         )
+        bar.update(episode + 1 - bar.n)
 
     return update
 
@@ -238,8 +240,9 @@ class MetaLearner:
             process, one after another). The results are the same either way: every run is seeded
             on its own and writes its final checkpoint, from which this process loads it. Each
             worker uses this process's torch thread count.
-        progress: a tqdm progress bar per phase (episodes; return, epsilon and loss of the last
-            episode). None (default): only when stderr is a terminal.
+        progress: the progress of each phase (episodes; return, epsilon and loss of the last
+            episode). None (default): a tqdm bar when stderr is a terminal, else about ten plain
+            lines per phase (:func:`c3f.console.progress_bar`); True: a tqdm bar; False: nothing.
         wandb: also log every phase's per-episode returns to torchrl's ``WandbLogger`` in offline
             mode (no account, no network; files under ``workdir/wandb`` or ``./wandb``), one wandb
             run for :meth:`run` and one for :meth:`sequential_transfer`.
@@ -350,9 +353,10 @@ class MetaLearner:
         return path
 
     def _bar(self, desc: str, total: int):
-        from tqdm import tqdm
-
-        return tqdm(total=total, desc=desc, disable=None if self.progress is None else not self.progress)
+        # The run's name leads every phase's line: a log of several runs at once stays readable.
+        key = getattr(self.sequence, "key", None)
+        run = f"{self.algorithm.name}{'' if key is None else f' seq{key}'} seed{self.seed}"
+        return progress_bar(f"{run} {desc}", total, self.progress)
 
     def _start_wandb(self, protocol: str) -> None:
         if not self.wandb:
@@ -490,8 +494,7 @@ class MetaLearner:
             loss = self.algorithm.build(_make_env(self.train_tasks[0])).loss
         groups = parameter_group_map(loss, theta)
         rates = self.rates.with_defaults(self.algorithm.default_group_rates(self.rates.beta))
-        n_support = self.support_batch_episodes or self.trainer.batch_episodes
-        n_query = self.query_batch_episodes or self.trainer.batch_episodes
+        n_support, n_query = self.check_meta_batches(mode)
         with (
             _seeded(derive_seed(self.seed, _META_UPDATE, 1)),
             self._bar(f"meta-update ({mode.value})", self.meta_updates) as bar,
@@ -513,6 +516,24 @@ class MetaLearner:
                 )
                 bar.update(1)
         return theta
+
+    def check_meta_batches(self, mode: MetaMode | str | None = None) -> tuple[int, int]:
+        """The support and query batch sizes of the meta-update of ``mode`` (default: the
+        learner's), after checking that a meta-training run's replay holds that many distinct
+        episodes. Protocols call it before meta-training, so that a bad size fails at once."""
+        mode = self.mode if mode is None else MetaMode(mode)
+        n_support = self.support_batch_episodes or self.trainer.batch_episodes
+        n_query = self.query_batch_episodes or self.trainer.batch_episodes
+        held = min(self.meta_train_episodes, self.trainer.buffer_episodes)
+        if mode.uses_meta_gradient and n_support + n_query > held:
+            raise ValueError(
+                f"support_batch_episodes + query_batch_episodes={n_support + n_query} (None: "
+                f"trainer.batch_episodes={self.trainer.batch_episodes}); expected at most the "
+                f"{held} episodes a meta-training run's replay holds, min(meta_train_episodes="
+                f"{self.meta_train_episodes}, trainer.buffer_episodes={self.trainer.buffer_episodes}), "
+                f"for mode={mode.value!r}"
+            )
+        return n_support, n_query
 
     @staticmethod
     def _support_query(result: RunResult, i: int, n_support: int, n_query: int) -> MetaTask:
@@ -654,6 +675,7 @@ class MetaLearner:
 
     def run(self) -> MetaResult:
         """Meta-training, meta-update and meta-testing."""
+        self.check_meta_batches()
         self._start_wandb(f"c3f-{self.mode.value}")
         try:
             results = self.meta_train()

@@ -35,6 +35,7 @@ class MetaLearning(Protocol):
         return f"MetaLearning(mode={self.mode.value!r})"
 
     def run(self, learner: MetaLearner) -> ProtocolResult:
+        learner.check_meta_batches(self.mode)  # before hours of meta-training, not after
         results = learner.meta_train(joint=False)
         theta = learner.meta_update(results, mode=self.mode)
         # MAML's fine-tuning keeps MetaLearner.run's checkpoint name; the ablations get their own.

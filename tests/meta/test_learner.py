@@ -294,6 +294,24 @@ def test_progress_bars_name_every_phase(capsys):
     assert capsys.readouterr().err == ""
 
 
+def test_progress_off_a_terminal_is_plain_lines_per_phase(capsys):
+    # progress=None and capsys's stderr is no terminal: LogProgress lines, no tqdm redraws.
+    _learner(_matrix2()).run()
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    lines = err.splitlines()
+    for desc in (
+        "meta-train 1/2 climbing",
+        "meta-train 2/2 climbing",
+        "meta-update (fomaml)",
+        "meta-test climbing",
+    ):
+        phase = [line for line in lines if f"seed3 {desc}: " in line]
+        assert phase, desc
+        assert "(100%)" in phase[-1], phase
+    assert any("return=" in line for line in lines)
+
+
 def test_wandb_logs_offline_into_the_workdir(tmp_path, monkeypatch):
     # torchrl's WandbLogger sets WANDB_MODE; monkeypatch restores the environment afterwards.
     monkeypatch.setenv("WANDB_MODE", "offline")
@@ -437,3 +455,19 @@ def test_empty_sequence_and_mismatched_team_sizes():
     mixed = TaskSequence("navigation", "x", (_nav("I"), _nav("V")), _nav("IV"))
     with pytest.raises(ValueError, match="train_tasks\\[1\\] has .*same network shape"):
         _learner(mixed)
+
+
+@pytest.mark.parametrize("protocol", ["run", "c3f"])
+def test_meta_batches_larger_than_a_run_holds_fail_before_any_training(tmp_path, protocol):
+    from c3f.protocols import make_protocol
+
+    # 6 meta-training episodes hold 6 distinct episodes; MAML draws 4 + 4 of them per step
+    learner = _learner(mode="maml", support_batch_episodes=4, query_batch_episodes=4, workdir=tmp_path)
+    with pytest.raises(
+        ValueError, match=r"query_batch_episodes=8 .*at most the 6 episodes.*meta_train_episodes=6"
+    ):
+        learner.run() if protocol == "run" else make_protocol("c3f", mode="maml").run(learner)
+    assert not any((tmp_path / "checkpoints").glob("*.pt"))  # nothing was trained
+    # Reptile draws no batches: the same sizes are fine for it
+    assert learner.check_meta_batches("reptile") == (4, 4)
+    assert _learner(support_batch_episodes=3, query_batch_episodes=3).check_meta_batches() == (3, 3)
