@@ -33,6 +33,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ValueEstimators
 
 from c3f.algorithms import DCG, DCGConfig
+from c3f.checkpoint import read_checkpoint
 from c3f.console import quiet_third_party_logs
 from c3f.envs import make_task
 from c3f.envs.navigation.policies import GreedyAssignmentPolicy, reference_returns
@@ -231,7 +232,7 @@ def main() -> None:
                 params = trainer.run().params
             returns = greedy_returns(algorithm, params, task, worlds=EVAL_WORLDS, seed=EVAL_SEED)
             scores.append(normalised_score(float(np.mean(returns)), refs["stop"], refs["scripted"]))
-        q, mc = overestimation(algorithm, trainer_config, torch.load(checkpoint, weights_only=True), task)
+        q, mc = overestimation(algorithm, trainer_config, read_checkpoint(checkpoint), task)
         print(f"| {name}{suffix} | " + " | ".join(f"{s:.2f}" for s in scores) + f" | {q:.2f} | {mc:.2f} |")
 
 

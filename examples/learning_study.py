@@ -64,6 +64,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 
 from c3f.algorithms import DCG, Algorithm, DCGConfig, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_return, train_anchor  # noqa: E402
+from c3f.checkpoint import read_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import make_task  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
@@ -413,9 +414,7 @@ def plot_trajectories(cfg: Config, task_name: str, seed: int, path: Path) -> Non
     evaluation worlds."""
     task = make_study_task(cfg, task_name)
     algorithm, _ = method_setup(cfg, "dcg", task)
-    state = torch.load(
-        Path(cfg.outdir) / "runs" / task_name / "dcg" / f"seed{seed}" / "checkpoint.pt", weights_only=True
-    )
+    state = read_checkpoint(Path(cfg.outdir) / "runs" / task_name / "dcg" / f"seed{seed}" / "checkpoint.pt")
     parts = algorithm.build(task.make_env())
     parts.load_params(state["params"], target=False)
     env = parts.acting_env(task.make_env(), task.config.max_steps)

@@ -46,6 +46,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from c3f._checks import is_int, is_real, positive_int
 from c3f.algorithms.common import Algorithm
+from c3f.checkpoint import CheckpointError, backup_path, load_checkpoint, save_checkpoint
 from c3f.console import progress_bar
 from c3f.envs.conventions import env_sizes, episode_limit
 from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
@@ -53,7 +54,6 @@ from c3f.meta.training import (
     RunResult,
     SubTaskTrainer,
     TrainerConfig,
-    atomic_save,
     derive_seed,
     episode_seed,
 )
@@ -591,9 +591,17 @@ class MetaLearner:
             # The evaluations so far, saved after each one: a rerun or a resumed run skips them
             # (their parameters are gone from the run's checkpoint, which only holds the latest).
             evals_path = path.with_name(f"{name}_evals.pt")
-            evals = {"eval_at": [], "eval_returns_all": [], "eval_params": []}
-            if evals_path.exists():
-                evals = torch.load(evals_path, weights_only=True)
+            evals = load_checkpoint(evals_path)
+            if evals is None:
+                if path.exists() or backup_path(path).exists():
+                    # The run's checkpoint holds only its latest parameters: without the file of
+                    # evaluations, those of the earlier stops cannot be made again.
+                    raise CheckpointError(
+                        f"{evals_path} is missing but the fine-tuning checkpoint {path} exists: the "
+                        f"evaluations so far are lost; delete {path} (and {backup_path(path)}) to "
+                        "fine-tune afresh"
+                    )
+                evals = {"eval_at": [], "eval_returns_all": [], "eval_params": []}
             if not evals["eval_at"]:
                 self._record_eval(evals, 0, init, evals_path)
             desc = f"{name.replace('_', '-')} {_task_name(self.test_task)}"
@@ -633,7 +641,7 @@ class MetaLearner:
         evals["eval_at"].append(episode)
         evals["eval_returns_all"].append(self.evaluate(params))
         evals["eval_params"].append(params.detach().clone().to_dict())
-        atomic_save(evals, path)
+        save_checkpoint(evals, path)
 
     def meta_test(self, meta_params: TensorDictBase) -> FineTuneResult:
         """Fine-tunes ``meta_params`` on the test task for ``meta_test_episodes``.

@@ -28,6 +28,8 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import os
 import time
 import warnings
@@ -47,6 +49,7 @@ from torchrl.objectives import HardUpdate, SoftUpdate
 
 from c3f._checks import check, check_fields, is_int, is_real
 from c3f.algorithms.common import Algorithm, Components
+from c3f.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from c3f.envs.conventions import env_sizes
 from c3f.envs.conventions import episode_limit as find_episode_limit
 
@@ -62,7 +65,7 @@ __all__ = [
 TARGET_UPDATES = ("hard", "polyak")
 #: The key of ``Phi(s)`` for potential-based reward shaping (``TrainerConfig.potential_shaping``).
 POTENTIAL_KEY = "potential"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the run fingerprint
 
 # Stored besides the loss's in_keys: the padding mask and the time-limit flag.
 _EXTRA_KEYS = (("collector", "mask"), ("next", "truncated"))
@@ -225,16 +228,6 @@ def episode_seed(seed: int, episode: int) -> int:
 
 def _plain(td: TensorDictBase) -> dict:
     return td.detach().clone().to_dict()
-
-
-def atomic_save(obj: Any, path: Path) -> None:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then rename: a kill leaves the old file or the new one."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def episode_collector(
@@ -432,9 +425,63 @@ class SubTaskTrainer:
         self.episode_limit = episode_limit
 
     # -- checkpoints ------------------------------------------------------------------------------
+    @property
+    def fingerprint(self) -> str:
+        """What makes two runs the same run (a checkpoint of one resumes the other): the tasks, the
+        algorithm and its config, the trainer config, the seed, the episode limit and the initial
+        parameters. Not ``episodes`` (a run may be continued further) or the checkpoint interval."""
+        if getattr(self, "_fingerprint", None) is None:
+            # dataclass reprs (Task, the configs) are the same in every process; a bare callable's is not
+            tasks = [
+                repr(t) if dataclasses.is_dataclass(t) else getattr(t, "__qualname__", "") for t in self.tasks
+            ]
+            what = (
+                tasks,
+                self.algorithm.name,
+                self.algorithm.config,
+                self.config,
+                self.seed,
+                self.episode_limit,
+            )
+            digest = hashlib.sha1(repr(what).encode())
+            if self.init_params is not None:
+                init = self.init_params
+                init = init if isinstance(init, TensorDictBase) else TensorDict(dict(init))
+                for key in sorted(init.keys(True, True), key=str):
+                    digest.update(str(key).encode())
+                    digest.update(init.get(key).detach().cpu().contiguous().numpy().tobytes())
+            self._fingerprint = digest.hexdigest()[:16]
+        return self._fingerprint
+
+    def _validate(self, state: Any, path: Path) -> None:
+        """Refuses (:class:`CheckpointError`) a readable checkpoint that is not this run's."""
+        version = state.get("version") if isinstance(state, dict) else None
+        if version != CHECKPOINT_VERSION:
+            raise CheckpointError(
+                f"{path} has checkpoint format version={version!r}; this c3f writes and reads "
+                f"version {CHECKPOINT_VERSION} (it was written by another c3f version, or is no c3f checkpoint)"
+            )
+        if state["seed"] != self.seed:
+            raise CheckpointError(
+                f"the checkpoint at {path} has seed={state['seed']}; this run has {self.seed}"
+            )
+        k = self.config.episodes_per_poll
+        if state.get("episodes_per_poll", 1) != k:
+            # Polls of another size see other worlds: the run would not continue as it began.
+            raise CheckpointError(
+                f"the checkpoint at {path} was written with episodes_per_poll="
+                f"{state.get('episodes_per_poll', 1)}; this run has episodes_per_poll={k}"
+            )
+        if state.get("run") != self.fingerprint:
+            raise CheckpointError(
+                f"{path} belongs to another run (fingerprint {state.get('run')!r}; this run's is "
+                f"{self.fingerprint!r}: its task, algorithm, trainer settings, seed or initial parameters differ)"
+            )
+
     def _state(self, parts: Components, target_updater, buffer, episode: int, metrics: list[dict]) -> dict:
         return {
             "version": CHECKPOINT_VERSION,
+            "run": self.fingerprint,
             "seed": self.seed,
             "episode": episode,
             "episodes_per_poll": self.config.episodes_per_poll,
@@ -452,19 +499,6 @@ class SubTaskTrainer:
         }
 
     def _restore(self, state: dict, parts: Components, target_updater, buffer) -> tuple[int, list[dict]]:
-        if state.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"checkpoint version={state.get('version')!r}; expected {CHECKPOINT_VERSION}")
-        if state["seed"] != self.seed:
-            raise ValueError(
-                f"the checkpoint at {self.checkpoint_path} has seed={state['seed']}; this run has {self.seed}"
-            )
-        k = self.config.episodes_per_poll
-        if state.get("episodes_per_poll", 1) != k:
-            # Polls of another size see other worlds: the run would not continue as it began.
-            raise ValueError(
-                f"the checkpoint at {self.checkpoint_path} was written with episodes_per_poll="
-                f"{state.get('episodes_per_poll', 1)}; this run has episodes_per_poll={k}"
-            )
         if state["episode"] > self.episodes:
             # Resuming would return the later parameters as if they were those after `episodes`.
             raise ValueError(
@@ -531,8 +565,10 @@ class SubTaskTrainer:
         # The RNG stream of training starts here, after whatever the construction consumed.
         torch.manual_seed(self.seed)
         start, metrics = 0, []
-        if self.checkpoint_path is not None and self.checkpoint_path.exists():
-            state = torch.load(self.checkpoint_path, weights_only=True)
+        state = (
+            None if self.checkpoint_path is None else load_checkpoint(self.checkpoint_path, self._validate)
+        )
+        if state is not None:
             start, metrics = self._restore(state, parts, target_updater, buffer)
         try:
             batches = [iter(collector) for collector in collectors]
@@ -578,7 +614,7 @@ class SubTaskTrainer:
                 if self.checkpoint_path is not None and (
                     done // self.checkpoint_every > first // self.checkpoint_every or done == self.episodes
                 ):
-                    atomic_save(
+                    save_checkpoint(
                         self._state(parts, target_updater, buffer, done, metrics), self.checkpoint_path
                     )
                 if self.on_episode is not None:

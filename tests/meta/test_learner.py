@@ -471,3 +471,17 @@ def test_meta_batches_larger_than_a_run_holds_fail_before_any_training(tmp_path,
     # Reptile draws no batches: the same sizes are fine for it
     assert learner.check_meta_batches("reptile") == (4, 4)
     assert _learner(support_batch_episodes=3, query_batch_episodes=3).check_meta_batches() == (3, 3)
+
+
+def test_a_missing_evaluations_file_beside_a_fine_tuning_checkpoint_is_an_error_naming_it(tmp_path):
+    from c3f.checkpoint import CheckpointError
+
+    learner = _learner(workdir=tmp_path)
+    init = learner.initial_params()
+    learner.fine_tune(init, "meta_test")
+    evals = tmp_path / "checkpoints" / "meta_test_evals.pt"
+    evals.unlink()
+    for backup in evals.parent.glob("meta_test_evals.pt.prev"):
+        backup.unlink()
+    with pytest.raises(CheckpointError, match=r"meta_test_evals\.pt is missing .*delete .*meta_test\.pt"):
+        learner.fine_tune(init, "meta_test")

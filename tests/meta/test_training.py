@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from c3f.algorithms import DCG, DCGConfig
+from c3f.checkpoint import read_checkpoint
 from c3f.envs import make_task
 from c3f.meta import RunResult, SubTaskTrainer, TrainerConfig, episode_seed
 from c3f.testing import RecordingDCG, params_equal
@@ -234,8 +235,9 @@ def test_checkpoint_is_atomic_and_loads_weights_only(tmp_path):
     result = SubTaskTrainer(
         _nav(), algorithm, _config(), episodes=5, seed=0, checkpoint_path=path, checkpoint_every=2
     ).run()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.pt"]  # no .tmp left behind
-    state = torch.load(path, weights_only=True)
+    # no .tmp left behind; the previous checkpoint is kept as the backup
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.pt", "run.pt.prev"]
+    state = read_checkpoint(path)
     assert state["episode"] == 5 and state["episode_returns"] == result.episode_returns
     assert {"params", "target_params", "optimizer", "epsilon", "replay_buffer", "rng_state"} <= set(state)
     assert params_equal(TensorDict(state["params"]), result.params)
@@ -359,7 +361,7 @@ def test_killed_subprocess_resumes_bit_identical(tmp_path):
     time.sleep(0.2)  # land inside a later checkpoint interval
     proc.kill()  # SIGKILL, mid-run
     assert proc.wait() == -9, "the run finished before it could be killed"
-    killed_at = torch.load(ckpt, weights_only=True)["episode"]
+    killed_at = read_checkpoint(ckpt)["episode"]
     assert 0 < killed_at < episodes
     assert not out.exists()
 
