@@ -12,6 +12,8 @@ from collections.abc import Iterable
 
 import torch
 
+from c3f._checks import is_int
+
 __all__ = ["CoordinationGraph", "edge_mask_from_adjacency", "edge_mask_from_positions"]
 
 
@@ -37,8 +39,15 @@ class CoordinationGraph:
     def __init__(self, n_agents: int, pairs: Iterable[tuple[int, int]]) -> None:
         if not isinstance(n_agents, int) or isinstance(n_agents, bool) or n_agents < 1:
             raise ValueError(f"n_agents={n_agents!r}; expected an int >= 1")
+        try:
+            pairs = list(pairs)
+        except TypeError:
+            raise ValueError(f"pairs={pairs!r}; expected an iterable of (i, j) agent pairs") from None
         edges = set()
         for pair in pairs:
+            pair = pair.tolist() if hasattr(pair, "tolist") else pair  # a tensor or array row
+            if not (isinstance(pair, (tuple, list)) and len(pair) == 2 and all(is_int(v) for v in pair)):
+                raise ValueError(f"pairs contains {pair!r}; expected (i, j) pairs of int agent indices")
             i, j = (int(v) for v in pair)
             if not (0 <= i < n_agents and 0 <= j < n_agents) or i == j:
                 raise ValueError(

@@ -45,9 +45,20 @@ def _check_inputs(
     edge_mask: torch.Tensor | None = None,
     actions: torch.Tensor | None = None,
 ) -> tuple[torch.Size, int, int, int]:
-    """Validates shapes and dtypes (no pass over the data); returns ``(batch, n, A, E)``."""
+    """Validates types, shapes and dtypes (no pass over the data); returns ``(batch, n, A, E)``."""
     if not isinstance(graph, CoordinationGraph):
         raise ValueError(f"graph is a {type(graph).__name__}; expected a CoordinationGraph")
+    for name, value, optional in (
+        ("utilities", utilities, False),
+        ("payoffs", payoffs, False),
+        ("action_mask", action_mask, True),
+        ("edge_mask", edge_mask, True),
+        ("actions", actions, True),
+    ):
+        if not isinstance(value, torch.Tensor) and not (optional and value is None):
+            raise ValueError(
+                f"{name} is a {type(value).__name__}; expected a torch.Tensor{' or None' if optional else ''}"
+            )
     n, n_edges = graph.n_agents, graph.n_edges
     if not utilities.is_floating_point() or utilities.ndim < 2 or utilities.shape[-2] != n:
         raise ValueError(
@@ -81,6 +92,44 @@ def _check_inputs(
             f"expected an int64 tensor of shape {(*batch, n)}"
         )
     return batch, n, n_actions, n_edges
+
+
+def _first_bad(bad: torch.Tensor) -> list[int]:
+    return bad.nonzero()[0].tolist()
+
+
+def _check_finite(
+    utilities: torch.Tensor,
+    payoffs: torch.Tensor,
+    action_mask: torch.Tensor | None = None,
+) -> None:
+    """Utilities finite at the available actions, payoffs finite: a NaN or an infinity would
+    otherwise decide the argmax silently (NaN compares false, so argmax returns action 0)."""
+    bad = ~torch.isfinite(utilities)
+    if action_mask is not None:
+        bad &= action_mask
+    if bool(bad.any()):
+        at = _first_bad(bad)
+        raise ValueError(
+            f"utilities has the non-finite value {utilities[tuple(at)].item()} at index {at}; "
+            "expected finite values (at the available actions)"
+        )
+    bad = ~torch.isfinite(payoffs)
+    if bool(bad.any()):
+        at = _first_bad(bad)
+        raise ValueError(
+            f"payoffs has the non-finite value {payoffs[tuple(at)].item()} at index {at}; expected finite values"
+        )
+
+
+def _check_action_range(actions: torch.Tensor, n_actions: int) -> None:
+    bad = (actions < 0) | (actions >= n_actions)
+    if bool(bad.any()):
+        at = _first_bad(bad)
+        raise ValueError(
+            f"actions has the value {actions[tuple(at)].item()} at index {at}; expected action indices "
+            f"in [0, {n_actions}) (A = utilities.shape[-1])"
+        )
 
 
 def _check_some_action_available(action_mask: torch.Tensor | None) -> None:
@@ -148,6 +197,10 @@ def joint_q(
     Returns:
         ``[*B]`` joint values.
 
+    Raises:
+        ValueError: an input that is not a tensor (``graph`` not a CoordinationGraph), shapes or
+            dtypes that disagree, or an action index outside ``[0, A)``.
+
     Examples:
         >>> g = CoordinationGraph.full(2)
         >>> u = torch.tensor([[1.0, 0.0], [0.0, 3.0]])
@@ -156,6 +209,7 @@ def joint_q(
         tensor(12.)
     """
     batch, n, a, n_edges = _check_inputs(utilities, payoffs, graph, edge_mask=edge_mask, actions=actions)
+    _check_action_range(actions, a)
     b = math.prod(batch)
     u = utilities.reshape(b, n, a)
     p = payoffs.reshape(b, n_edges, a, a)
@@ -322,8 +376,10 @@ def max_plus(
         int64 ``[*B, n]`` joint actions.
 
     Raises:
-        ValueError: on shapes or dtypes that disagree with each other or with ``graph``, or an
-            agent without an available action.
+        ValueError: an input that is not a tensor (``graph`` not a CoordinationGraph), shapes or
+            dtypes that disagree with each other or with ``graph``, an agent
+            without an available action, or a NaN / infinity in ``payoffs`` or at an available
+            action of ``utilities``.
 
     Examples:
         >>> g = CoordinationGraph.full(2)
@@ -335,9 +391,10 @@ def max_plus(
         [1, 1]
     """
     batch, n, a, n_edges = _check_inputs(utilities, payoffs, graph, action_mask, edge_mask)
-    if not isinstance(iterations, int) or iterations < 0:
+    if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations < 0:
         raise ValueError(f"iterations={iterations!r}; expected an int >= 0")
     _check_some_action_available(action_mask)
+    _check_finite(utilities, payoffs, action_mask)
     if n_edges == 0 or iterations == 0:
         return _masked_argmax(utilities, action_mask)
 
@@ -383,8 +440,7 @@ def brute_force_argmax(
         int64 ``[*B, n]`` optimal joint actions.
 
     Raises:
-        ValueError: on bad shapes, an agent without an available action, or more than 10**6
-            joint actions.
+        ValueError: as for :func:`max_plus`, and for more than 10**6 joint actions.
 
     Examples:
         >>> g = CoordinationGraph.full(2)
@@ -399,6 +455,7 @@ def brute_force_argmax(
             f"expected at most {_BRUTE_FORCE_MAX_JOINT_ACTIONS} for enumeration"
         )
     _check_some_action_available(action_mask)
+    _check_finite(utilities, payoffs, action_mask)
     b = math.prod(batch)
     u = utilities.reshape(b, n, a)
     if action_mask is not None:
