@@ -187,7 +187,9 @@ class NavigationParallelEnv(ParallelEnv):
         Args:
             actions: agent id -> action index, for every agent in ``agents``.
         """
-        unknown = sorted(set(actions) - set(self.possible_agents))
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions={actions!r}; expected a dict from agent ids to action indices")
+        unknown = sorted(set(actions) - set(self.possible_agents), key=str)
         if unknown:
             raise ValueError(
                 f"actions has ids {unknown} that are not agents of this env; expected keys of {self.agents}"

@@ -216,8 +216,12 @@ class NavigationEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         key = (self.group, "action")
-        action = tensordict.get(key)
+        action = tensordict.get(key, None)
         expected = (*self.batch_size, self.n_agents)
+        if action is None:
+            raise ValueError(
+                f"the input has no {key} entry; expected integer actions of shape {expected} (robot slots)"
+            )
         name = repr(key)
         if tuple(action.shape) != expected:
             raise ValueError(
