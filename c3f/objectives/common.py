@@ -295,8 +295,45 @@ class EpisodeTDLoss(LossModule):
                 f"the input has batch size {tuple(td.batch_size)}; expected sequences [B, T] "
                 "(time last), e.g. whole episodes from a replay buffer"
             )
+        self._check_batch(td)
         with set_recurrent_mode(True):
             return self._values(td, params)
+
+    def _check_batch(self, td: TensorDictBase) -> None:
+        """Refuses a batch the loss would turn into a wrong number or a NaN without noticing: a
+        missing entry, actions that are no indices in ``[0, A)``, non-finite rewards, non-bool end
+        flags. One pass over the actions and rewards, small beside the network's."""
+        k = self.tensor_keys
+        flags = [("next", *_tuple(key)) for key in (k.done, k.terminated)]
+        reward = ("next", *_tuple(k.reward))
+        needed = [k.action, reward, *flags]  # the network's inputs are its own to check
+        missing = [key for key in needed if td.get(key, None) is None]
+        if missing:
+            raise ValueError(f"the input lacks the entries {missing}; expected {needed} (see set_keys)")
+        action = td.get(k.action)
+        if action.dtype.is_floating_point or action.dtype.is_complex or action.dtype == torch.bool:
+            raise ValueError(f"{k.action} has dtype {action.dtype}; expected integer action indices")
+        n_actions = self.n_actions
+        bad = (action < 0) | (action >= n_actions)
+        mask = td.get(k.mask, None)
+        if mask is not None:  # padded steps carry no action that counts
+            bad &= _step_shaped("mask", mask, action.shape[: td.batch_dims]).reshape(
+                *action.shape[: td.batch_dims], *([1] * (action.ndim - td.batch_dims))
+            )
+        if bool(bad.any()):
+            at = bad.nonzero()[0].tolist()
+            raise ValueError(
+                f"{k.action} has the value {action[tuple(at)].item()} at index {at}; expected action "
+                f"indices in [0, {n_actions})"
+            )
+        rewards = td.get(reward)
+        if not rewards.is_floating_point() or not bool(torch.isfinite(rewards).all()):
+            raise ValueError(
+                f"{reward} has dtype {rewards.dtype} or non-finite values; expected finite floats"
+            )
+        for key in flags:
+            if td.get(key).dtype != torch.bool:
+                raise ValueError(f"{key} has dtype {td.get(key).dtype}; expected torch.bool")
 
     def _bootstrap(
         self,

@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from c3f._checks import is_real
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
 from c3f.modules.maxplus import joint_q, max_plus
 from c3f.modules.network import DCGValueNetwork
@@ -140,13 +141,15 @@ def dcg_loss(
         >>> loss.detach()
         tensor(1.)
     """
-    if not 0.0 <= gamma <= 1.0:
+    if not (is_real(gamma) and 0.0 <= gamma <= 1.0):
         raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
     q_taken = joint_q(utilities, payoffs, graph, actions, edge_mask)
     batch = q_taken.shape
     if state_value is not None:
         q_taken = q_taken + _step_shaped("state_value", state_value, batch)
     rewards = _step_shaped("rewards", rewards, batch)
+    if not rewards.is_floating_point() or not bool(torch.isfinite(rewards).all()):
+        raise ValueError(f"rewards has dtype {rewards.dtype} or non-finite values; expected finite floats")
     terminated = _step_shaped("terminated", terminated, batch)
     if terminated.dtype != torch.bool:
         raise ValueError(f"terminated has dtype {terminated.dtype}; expected torch.bool")
@@ -257,7 +260,7 @@ class DCGLoss(EpisodeTDLoss):
             raise ValueError(f"loss_function={loss_function!r}; expected one of {LOSS_FUNCTIONS}")
         super().__init__()
         self.delay_value, self.loss_function, self.use_edge_mask = delay_value, loss_function, use_edge_mask
-        self.graph = value_network.graph
+        self.graph, self.n_actions = value_network.graph, value_network.n_actions
         self.max_plus_kwargs = {"iterations": iterations, "anytime": anytime, "compile": compile}
         self.convert_to_functional(value_network, "value_network", create_target_params=delay_value)
         self._state_value = value_network.state_value_head is not None

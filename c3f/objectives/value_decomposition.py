@@ -134,6 +134,7 @@ class ValueDecompositionLoss(EpisodeTDLoss):
         self._mixes = value_network.mixer is not None
         self.convert_to_functional(value_network, "value_network", create_target_params=delay_value)
         self._network_in_keys = list(agents.in_keys)
+        self.n_actions = agents.n_actions
         self.set_keys(
             action_value=agents.action_value_key,
             action=(agents.group, "action"),

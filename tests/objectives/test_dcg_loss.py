@@ -150,7 +150,7 @@ def test_set_keys_renames_what_the_loss_reads():
     td = _batch()
     td.rename_key_(("next", "reward"), ("next", "team_reward"))
     loss = _loss()
-    with pytest.raises(KeyError):
+    with pytest.raises(ValueError, match=r"lacks the entries \[\('next', 'reward'\)\]"):
         loss(td)
     loss.set_keys(reward="team_reward")
     assert torch.isfinite(loss(td)["loss"])
