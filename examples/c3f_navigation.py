@@ -226,9 +226,25 @@ def parse_config(argv: list[str] | None = None) -> Config:
         "checkpoint_every",
         "bootstrap_resamples",
         "episodes_per_poll",
+        "meta_train_episodes",
+        "meta_test_episodes",
+        "eval_every",
+        "eval_episodes",
+        "hidden_size",
+        "updet_width",
+        "batch_episodes",
+        "meta_batch_episodes",
+        "updates_per_episode",
+        "eps_anneal_steps",
+        "fine_tune_eps_anneal_steps",
     ):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
+    if cfg.max_steps < 0:
+        parser.error(f"--max-steps {cfg.max_steps}; expected an int >= 0 (0: the tasks' own episode length)")
+    for name in ("alpha", "beta_utility", "beta_payoff"):
+        if not (math.isfinite(getattr(cfg, name)) and getattr(cfg, name) >= 0):
+            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a finite float >= 0")
     try:
         seeds = seed_list(cfg)
     except ValueError:
@@ -241,7 +257,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
                 f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
                 f"--episodes-per-poll {cfg.episodes_per_poll}"
             )
-    if not 0 <= cfg.fine_tune_eps_start <= 1:
+    if not 0 <= cfg.fine_tune_eps_start <= 1:  # (False for NaN too)
         parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
     # MAML and FOMAML draw support + query batches of distinct episodes from each run's replay
     gradient_modes = [m for m in method_list(cfg) if m in METHODS and METHODS[m].mode in ("maml", "fomaml")]

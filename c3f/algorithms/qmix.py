@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from torchrl.envs import EnvBase
 
-from c3f._checks import check, check_fields
+from c3f._checks import check, check_fields, is_int
 from c3f.algorithms.common import QLearningConfig
 from c3f.algorithms.value_decomposition import ValueDecompositionAlgorithm
 from c3f.modules.mixers import QMixer
@@ -31,7 +31,8 @@ class QMIXConfig(QLearningConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         check_fields(self, "positive_int", "mixing_embed_dim", "hypernet_embed")
-        check("hypernet_layers", self.hypernet_layers, self.hypernet_layers in (1, 2), "1 or 2")
+        layers = self.hypernet_layers
+        check("hypernet_layers", layers, is_int(layers) and layers in (1, 2), "1 or 2")
 
 
 class QMIX(ValueDecompositionAlgorithm):
