@@ -69,8 +69,11 @@ import hashlib
 import json
 import math
 import multiprocessing
+import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,6 +96,7 @@ from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, TrainerConfig  # noqa: E402
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
 from c3f.protocols import Protocol, ProtocolResult, make_protocol  # noqa: E402
+from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -390,6 +394,12 @@ def _summary(result: ProtocolResult, init_return: float) -> dict:
     }
 
 
+def run_seed_in_worker(cfg: Config, sequence: int, seed: int) -> dict:
+    """:func:`run_seed` in a worker process, which handles the stop signals on its own."""
+    with stop_on_signals(forward_to_children=False):
+        return run_seed(cfg, sequence, seed)
+
+
 def run_seed(cfg: Config, sequence: int, seed: int) -> dict:
     """Every method of ``cfg`` for one sequence and seed: ``{"sequence", "seed", "references": {"stop",
     "scripted"}, "methods": {label: {"act", "returns", "eval_at", "eval_returns", "eval_params",
@@ -593,12 +603,22 @@ def main(argv: list[str] | None = None) -> None:
     print(f"methods {labels}, seeds {seeds}, {cfg.jobs} job(s)")
     pairs = [(k, s) for k in sequences for s in seeds]
     start = time.perf_counter()
-    if cfg.jobs > 1:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
-            results = list(pool.map(run_seed, [cfg] * len(pairs), *zip(*pairs, strict=True)))
-    else:
-        results = [run_seed(cfg, k, s) for k, s in pairs]
+    # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes.
+    try:
+        with stop_on_signals():
+            if cfg.jobs > 1:
+                context = multiprocessing.get_context("spawn")
+                with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
+                    results = list(
+                        pool.map(run_seed_in_worker, [cfg] * len(pairs), *zip(*pairs, strict=True))
+                    )
+            else:
+                results = [run_seed(cfg, k, s) for k, s in pairs]
+    except (StopRequested, BrokenProcessPool) as stop:
+        if not isinstance(stop, StopRequested) and not stop_requested():
+            raise  # a worker died on its own
+        print(f"stopped cleanly: {stop}; the same command resumes from the checkpoints", file=sys.stderr)
+        raise SystemExit(128 + (requested_signal() or signal.SIGINT)) from None
     for result in results:
         final = {m: round(a["returns"][-1], 2) for m, a in result["methods"].items()}
         print(f"sequence {result['sequence']} seed {result['seed']}: last meta-test training returns {final}")

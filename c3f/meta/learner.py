@@ -57,6 +57,7 @@ from c3f.meta.training import (
     derive_seed,
     episode_seed,
 )
+from c3f.stopping import stop_on_signals
 
 __all__ = ["FineTuneResult", "MetaLearner", "MetaResult", "TransferResult"]
 
@@ -91,7 +92,8 @@ def _seeded(seed: int) -> Iterator[None]:
 def _train_in_worker(trainer_kwargs: dict[str, Any], threads: int) -> None:
     """A worker process's job: one :class:`SubTaskTrainer` run to its final checkpoint."""
     torch.set_num_threads(threads)
-    SubTaskTrainer(**trainer_kwargs).run()
+    with stop_on_signals(forward_to_children=False):
+        SubTaskTrainer(**trainer_kwargs).run()
 
 
 def _progress_callback(bar: Any) -> Callable[[int, dict[str, float]], None]:

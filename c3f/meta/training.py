@@ -52,6 +52,7 @@ from c3f.algorithms.common import Algorithm, Components
 from c3f.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from c3f.envs.conventions import env_sizes
 from c3f.envs.conventions import episode_limit as find_episode_limit
+from c3f.stopping import StopRequested, requested_signal, stop_requested
 
 __all__ = [
     "RunResult",
@@ -611,11 +612,23 @@ class SubTaskTrainer:
                     row.update(learned, time_s=seconds)
                 metrics.extend(rows)
                 done = first + len(lengths)
+                stop = stop_requested()  # a signal during the poll: stop here, at a checkpoint
                 if self.checkpoint_path is not None and (
-                    done // self.checkpoint_every > first // self.checkpoint_every or done == self.episodes
+                    done // self.checkpoint_every > first // self.checkpoint_every
+                    or done == self.episodes
+                    or stop
                 ):
                     save_checkpoint(
                         self._state(parts, target_updater, buffer, done, metrics), self.checkpoint_path
+                    )
+                if stop:
+                    where = (
+                        "no checkpoint_path: the progress is lost"
+                        if self.checkpoint_path is None
+                        else (f"checkpoint {self.checkpoint_path}; run it again to resume")
+                    )
+                    raise StopRequested(
+                        f"stopped after episode {done} of {self.episodes} ({where})", requested_signal()
                     )
                 if self.on_episode is not None:
                     for i, row in enumerate(rows):

@@ -1,0 +1,191 @@
+"""Stops and kills anywhere: the recipe (tiny config) killed and restarted ends with the table and
+parameters of an uninterrupted run; SIGTERM / SIGINT stop it cleanly at a checkpoint first."""
+
+from __future__ import annotations
+
+import csv
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from c3f.algorithms import DCG, DCGConfig
+from c3f.checkpoint import read_checkpoint
+from c3f.envs import make_task
+from c3f.meta import SubTaskTrainer, TrainerConfig
+from c3f.stopping import StopRequested, clear_stop, request_stop, stop_on_signals, stop_requested
+from c3f.testing import params_equal
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "examples" / "c3f_navigation.py"
+SMALL = [
+    *("--methods", "C3F,DCG-transfer", "--seeds", "0", "--meta-train-episodes", "8"),
+    *("--meta-test-episodes", "6", "--eval-every", "3", "--max-steps", "5", "--hidden-size", "8"),
+    *("--batch-episodes", "2", "--meta-batch-episodes", "2", "--episodes-per-poll", "1"),
+    *("--updates-per-episode", "1", "--bootstrap-resamples", "200", "--checkpoint-every", "1"),
+]
+
+
+@pytest.fixture(autouse=True)
+def _no_pending_stop():
+    clear_stop()
+    yield
+    clear_stop()
+
+
+# -- in-process --------------------------------------------------------------------------------------
+def _trainer(path, episodes):
+    task = make_task("navigation", "I").replace_config(max_steps=6)
+    algorithm = DCG(DCGConfig(hidden_size=8, eps_anneal_steps=50))
+    config = TrainerConfig(batch_episodes=2, buffer_episodes=6, target_update_episodes=3)
+    stop_at = {"episode": None}
+
+    def on_episode(episode, row):
+        if episode == stop_at["episode"]:
+            request_stop()
+
+    trainer = SubTaskTrainer(
+        task,
+        algorithm,
+        config,
+        episodes=episodes,
+        seed=4,
+        checkpoint_path=path,
+        checkpoint_every=50,
+        on_episode=on_episode,
+    )
+    return trainer, stop_at
+
+
+def test_a_requested_stop_ends_the_poll_writes_a_checkpoint_and_resumes_bit_identically(tmp_path):
+    path = tmp_path / "run.pt"
+    full = _trainer(None, 8)[0].run()
+    trainer, stop_at = _trainer(path, 8)
+    stop_at["episode"] = 2  # requested after episode 3; the next poll (episode 4) still completes
+    with pytest.raises(StopRequested, match=r"stopped after episode 4 of 8 \(checkpoint .*run\.pt"):
+        trainer.run()
+    assert read_checkpoint(path)["episode"] == 4  # checkpoint_every=50: written because of the stop
+    clear_stop()
+    resumed = _trainer(path, 8)[0].run()
+    assert params_equal(resumed.params, full.params)
+    assert resumed.episode_returns == full.episode_returns
+
+
+def test_signals_request_a_stop_and_a_second_one_interrupts_at_once():
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    with stop_on_signals():
+        signal.raise_signal(signal.SIGTERM)
+        assert stop_requested()  # nothing raised: the training loop decides where to stop
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)  # the second: Python's default, now
+    assert {s: signal.getsignal(s) for s in before} == before
+
+
+# -- the recipe in subprocesses ---------------------------------------------------------------------
+def _start(outdir: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(
+        [sys.executable, str(RECIPE), *SMALL, "--outdir", str(outdir)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _table(outdir: Path) -> list[list[str]]:
+    with open(outdir / "table.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    act = rows[0].index("ACT(s)")  # wall time: the one column that may differ
+    return [row[:act] + row[act + 1 :] for row in rows]
+
+
+def _final_params(outdir: Path) -> dict[str, dict]:
+    files = sorted((outdir / "runs").rglob("checkpoints/*.pt"))
+    return {str(f.relative_to(outdir)): read_checkpoint(f) for f in files}
+
+
+def _same_runs(a: Path, b: Path) -> None:
+    assert _table(a) == _table(b)
+    pa, pb = _final_params(a), _final_params(b)
+    assert sorted(pa) == sorted(pb)
+    for name in pa:
+        for key in ("params", "eval_params"):
+            if key in pa[name]:
+                left, right = pa[name][key], pb[name][key]
+                left = left if isinstance(left, list) else [left]
+                right = right if isinstance(right, list) else [right]
+                for x, y in zip(left, right, strict=True):
+                    assert params_equal(_td(x), _td(y)), (name, key)
+
+
+def _td(d):
+    from tensordict import TensorDict
+
+    return TensorDict(d)
+
+
+def _wait_for_a_checkpoint(outdir: Path, proc: subprocess.Popen, timeout=180) -> None:
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        if any((outdir / "runs").rglob("checkpoints/meta_train_0.pt")):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no checkpoint appeared (exit {proc.poll()})")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    outdir = tmp_path_factory.mktemp("uninterrupted")
+    proc = _start(outdir)
+    start = time.monotonic()
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    return outdir, time.monotonic() - start
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
+def test_sigterm_and_sigint_stop_cleanly_and_the_rerun_gives_the_uninterrupted_result(
+    tmp_path, uninterrupted, sig
+):
+    proc = _start(tmp_path)
+    _wait_for_a_checkpoint(tmp_path, proc)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err[-3000:]
+    assert "stopped cleanly" in err and "resumes" in err
+    assert "Traceback" not in err
+    rerun = _start(tmp_path)
+    out, err = rerun.communicate(timeout=300)
+    assert rerun.returncode == 0, err[-3000:]
+    _same_runs(tmp_path, uninterrupted[0])
+
+
+@pytest.mark.slow
+def test_sigkill_at_five_random_points_then_a_restart_each_time_gives_the_uninterrupted_result(
+    tmp_path, uninterrupted
+):
+    outdir, seconds = uninterrupted
+    rng = random.Random(20261216)
+    points = []
+    for _ in range(5):
+        proc = _start(tmp_path)
+        # past the imports (the first kill: past the first checkpoint), then a random point in a
+        # fifth of a full run's time: each restart resumes and gets a little further
+        _wait_for_a_checkpoint(tmp_path, proc) if not points else time.sleep(4)
+        points.append(rng.uniform(0.0, 0.2 * seconds))
+        time.sleep(points[-1])
+        assert proc.poll() is None, f"the run finished before kill {len(points)} (points {points})"
+        proc.kill()
+        proc.communicate()
+        assert proc.returncode == -signal.SIGKILL
+    final = _start(tmp_path)
+    out, err = final.communicate(timeout=300)
+    assert final.returncode == 0, err[-3000:]
+    _same_runs(tmp_path, outdir)
