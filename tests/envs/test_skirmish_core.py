@@ -462,10 +462,10 @@ def test_dead_agents_may_only_noop_and_non_strict_mode_falls_back():
         ({"substeps": 0}, "substeps=0; expected an int >= 1"),
         ({"map_size": (0, 32)}, r"map_size=\(0, 32\); expected a finite, positive"),
         ({"ally_spawn": (40, 16)}, r"ally_spawn=\(40, 16\) lies outside the map"),
-        ({"spawn_noise": -1}, "spawn_noise=-1; expected a finite number >= 0"),
+        ({"spawn_noise": -1}, "spawn_noise=-1; expected a finite float >= 0"),
         ({"ally_positions": ((1, 1),)}, "ally_positions=.*expected 2 .* points"),
         ({"enemy_positions": ((1, 1), (50, 1))}, r"enemy_positions\[1\]=\(50, 1\) lies outside the map"),
-        ({"reward_scale_rate": 0}, "reward_scale_rate=0; expected a number > 0"),
+        ({"reward_scale_rate": 0}, "reward_scale_rate=0; expected a finite float > 0"),
     ],
 )
 def test_invalid_scenarios_raise(kwargs, match):

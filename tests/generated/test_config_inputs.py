@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from c3f.algorithms import ALGORITHMS, make_algorithm
-from c3f.envs import task_sequence
+from c3f.envs import make_task, task_sequence
 from c3f.meta import MetaLearner, MetaRates, TrainerConfig
 
 #: values no int / float / bool / choice field accepts (a bool is no count, NaN and inf no rate)
@@ -24,16 +24,17 @@ NEGATIVE = st.one_of(st.integers(-(10**6), -1), st.floats(-1e6, -1e-3))
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _bad_for(field: dataclasses.Field, default) -> st.SearchStrategy:
-    """Values that ``field`` (its type from its default) can never take."""
+def _bad_for(field: dataclasses.Field, default, signed: bool = False) -> st.SearchStrategy:
+    """Values that ``field`` (its type from its default) can never take; ``signed``: a real that
+    may be negative."""
     if isinstance(default, bool):
         return st.one_of(st.sampled_from([0, 1, "yes", None, 1.0]))
     if isinstance(default, int):
         return st.one_of(NEVER_VALID, NEGATIVE, st.just(True), st.floats(0.1, 0.9))
     if isinstance(default, float):
-        return st.one_of(NEVER_VALID, st.just(True), st.floats(-1e6, -1e-3))
+        return st.one_of(NEVER_VALID, st.just(True), *([] if signed else [st.floats(-1e6, -1e-3)]))
     if isinstance(default, str):
-        return st.one_of(st.sampled_from(["", "nonsense", None, 3]))
+        return st.one_of(st.sampled_from(["", "nonsense", 3]))  # (None may mean "the default")
     return st.nothing()
 
 
@@ -144,3 +145,28 @@ def test_recipe_refuses_generated_bad_flags_naming_them(flag, data, capsys):
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert flag in err, err
+
+
+ENV_CONFIGS = {
+    "navigation": make_task("navigation", "2x2").config,
+    "skirmish": make_task("skirmish", "2s3z_vs_2s3z").config,
+}
+ENV_FIELDS = sorted(
+    (family, field.name)
+    for family, config in ENV_CONFIGS.items()
+    for field in dataclasses.fields(config)
+    if isinstance(getattr(config, field.name), bool | int | float | str)
+)
+
+
+#: Rewards that may be negative (a defeat bonus, a base).
+ENV_SIGNED = {("navigation", "reward_base"), ("skirmish", "reward_defeat"), ("skirmish", "reward_win")}
+
+
+@pytest.mark.parametrize("family, field", ENV_FIELDS)
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_every_env_config_field_refuses_generated_bad_values(family, field, data):
+    config = ENV_CONFIGS[family]
+    value = data.draw(_bad_for(None, getattr(config, field), signed=(family, field) in ENV_SIGNED))
+    expect_error_naming(field, lambda: dataclasses.replace(config, **{field: value}))

@@ -21,6 +21,7 @@ from numbers import Integral
 
 import numpy as np
 
+from c3f._checks import is_real
 from c3f.envs.conventions import EntitySlots
 
 __all__ = [
@@ -351,23 +352,26 @@ class NavigationConfig:
             raise ValueError(
                 f"n_targets={self.n_targets} exceeds max_targets={self.max_targets}; expected n_targets <= max_targets"
             )
+        # is_real: finite and no bool (True would be taken for 1 without a word)
         for name in ("cover_radius", "control_period"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if not (is_real(value) and value > 0):
                 raise ValueError(f"{name}={value!r} is invalid; expected a finite number > 0")
         for name in ("comm_radius", "collision_penalty"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            if not (is_real(value) and value >= 0):
                 raise ValueError(f"{name}={value!r} is invalid; expected a finite number >= 0")
-        if not (isinstance(self.reward_base, int | float) and math.isfinite(self.reward_base)):
+        if not is_real(self.reward_base):
             raise ValueError(f"reward_base={self.reward_base!r} is invalid; expected a finite number")
+        if not isinstance(self.crash_on_collision, bool):
+            raise ValueError(f"crash_on_collision={self.crash_on_collision!r} is invalid; expected a bool")
         if self.distance_unit not in UNIT_SCALES:
             raise ValueError(
                 f"distance_unit={self.distance_unit!r} is not a unit; expected one of {list(UNIT_SCALES)}"
             )
 
     def _validate_crashes(self) -> None:
-        if not (isinstance(self.crash_rate, int | float) and 0.0 <= self.crash_rate <= 1.0):
+        if not (is_real(self.crash_rate) and 0.0 <= self.crash_rate <= 1.0):
             raise ValueError(f"crash_rate={self.crash_rate!r} is invalid; expected a probability in [0, 1]")
         self._check_substitute(self.substitute_type, "substitute_type")
         for k, crash in enumerate(self.crashes):

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from c3f._checks import check_fields
 from c3f.envs.registry import replace_slot_type
 from c3f.envs.skirmish.units import UNIT_TYPES
 
@@ -146,8 +147,7 @@ class SkirmishScenario:
         put("enemy_spawn", _point(self.enemy_spawn, "enemy_spawn", (w, h)))
         if self.attack_point is not None:
             put("attack_point", _point(self.attack_point, "attack_point", (w, h)))
-        if not (isinstance(self.spawn_noise, int | float) and 0.0 <= self.spawn_noise < math.inf):
-            raise ValueError(f"spawn_noise={self.spawn_noise!r}; expected a finite number >= 0")
+        check_fields(self, "nonnegative_real", "spawn_noise", "reward_negative_scale", "reward_death_value")
         for arg, team in (("ally_positions", self.allies), ("enemy_positions", self.enemies)):
             value = getattr(self, arg)
             if value is None:
@@ -155,10 +155,11 @@ class SkirmishScenario:
             if isinstance(value, str) or not isinstance(value, Sequence) or len(value) != len(team):
                 raise ValueError(f"{arg}={value!r}; expected {len(team)} (x, y) points, one per unit")
             put(arg, tuple(_point(p, f"{arg}[{i}]", (w, h)) for i, p in enumerate(value)))
-        if not (self.reward_scale_rate > 0):
-            raise ValueError(f"reward_scale_rate={self.reward_scale_rate!r}; expected a number > 0")
-        if not (self.reward_negative_scale >= 0):
-            raise ValueError(f"reward_negative_scale={self.reward_negative_scale!r}; expected a number >= 0")
+        check_fields(self, "positive_real", "reward_scale_rate")
+        check_fields(self, "real", "reward_win", "reward_defeat")
+        check_fields(
+            self, "bool", "reward_only_positive", "reward_scale", "obs_last_action", "state_last_action"
+        )
 
     @classmethod
     def from_name(cls, name: str, **kwargs: Any) -> SkirmishScenario:
