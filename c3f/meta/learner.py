@@ -30,6 +30,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import math
 import multiprocessing
 import os
 import tempfile
@@ -101,9 +102,10 @@ def _progress_callback(bar: Any) -> Callable[[int, dict[str, float]], None]:
 
     def update(episode: int, row: dict[str, float]) -> None:
         # postfix first: a LogProgress prints its line in update(), with this episode's values
+        # NaN loss: no gradient step yet (the replay holds fewer episodes than a batch)
+        loss = "-" if math.isnan(row["loss"]) else f"{row['loss']:.4g}"
         bar.set_postfix(
-            {"return": f"{row['return']:.2f}", "eps": f"{row['epsilon']:.3f}", "loss": f"{row['loss']:.4g}"},
-            refresh=False,
+            {"return": f"{row['return']:.2f}", "eps": f"{row['epsilon']:.3f}", "loss": loss}, refresh=False
         )
         bar.update(episode + 1 - bar.n)
 
