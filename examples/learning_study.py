@@ -47,6 +47,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -228,6 +229,13 @@ def run_trainer(cfg: Config, task_name: str, method: str, seed: int) -> dict:
         curve["train"] = result.episode_metrics
         curve["time_s"] += time.perf_counter() - tic
         _atomic_json(curve, curve_path)
+        # one line per evaluation chunk: a log of a long study shows how far each run got
+        print(
+            f"{task_name} {method} seed{seed}: {stop}/{cfg.episodes} episodes, greedy return "
+            f"{float(np.mean(curve['returns'][-1])):.1f}, {curve['time_s']:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     return _up_to(curve, cfg.episodes)
 
 
