@@ -77,13 +77,18 @@ def test_a_requested_stop_ends_the_poll_writes_a_checkpoint_and_resumes_bit_iden
 
 
 def test_signals_request_a_stop_and_a_second_one_interrupts_at_once():
-    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    with stop_on_signals():
-        signal.raise_signal(signal.SIGTERM)
-        assert stop_requested()  # nothing raised: the training loop decides where to stop
-        with pytest.raises(KeyboardInterrupt):
-            signal.raise_signal(signal.SIGINT)  # the second: Python's default, now
-    assert {s: signal.getsignal(s) for s in before} == before
+    # Python's own SIGINT handler before the block (another test or library may have changed it)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+        with stop_on_signals():
+            signal.raise_signal(signal.SIGTERM)
+            assert stop_requested()  # nothing raised: the training loop decides where to stop
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)  # the second: the previous handler's, now
+        assert {s: signal.getsignal(s) for s in before} == before
+    finally:
+        signal.signal(signal.SIGINT, outer)
 
 
 # -- the recipe in subprocesses ---------------------------------------------------------------------
