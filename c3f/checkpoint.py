@@ -53,11 +53,11 @@ def save_checkpoint(obj: Any, path: str | os.PathLike) -> None:
     path = Path(path)
     buffer = io.BytesIO()
     torch.save(obj, buffer)
-    payload = buffer.getbuffer()
+    payload = buffer.getbuffer()  # a view, not a copy: checkpoints with a replay run to 100s of MB
     envelope = {
         "format": FORMAT,
         "sha256": hashlib.sha256(payload).hexdigest(),
-        "payload": torch.frombuffer(bytearray(payload), dtype=torch.uint8),
+        "payload": torch.frombuffer(payload, dtype=torch.uint8),
     }
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
@@ -94,7 +94,7 @@ def read_checkpoint(path: str | os.PathLike) -> Any:
         raise CheckpointError(
             f"{path} is no {FORMAT} file (format {found!r}): written by another c3f version or another program"
         )
-    payload = envelope["payload"].numpy().tobytes()
+    payload = memoryview(envelope["payload"].numpy())
     if hashlib.sha256(payload).hexdigest() != envelope["sha256"]:
         raise CheckpointError(f"{path} is damaged: its content does not match its SHA-256")
     return torch.load(io.BytesIO(payload), weights_only=True)
