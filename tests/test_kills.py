@@ -137,9 +137,11 @@ def _td(d):
 
 
 def _wait_for_a_checkpoint(outdir: Path, proc: subprocess.Popen, timeout=180) -> None:
+    """Until this process has written a checkpoint: it is past its imports and training."""
+    since = time.time()
     deadline = time.monotonic() + timeout
     while proc.poll() is None and time.monotonic() < deadline:
-        if any((outdir / "runs").rglob("checkpoints/meta_train_0.pt")):
+        if any(f.stat().st_mtime >= since for f in (outdir / "runs").rglob("checkpoints/*.pt")):
             return
         time.sleep(0.05)
     raise AssertionError(f"no checkpoint appeared (exit {proc.poll()})")
@@ -181,15 +183,36 @@ def test_sigkill_at_five_random_points_then_a_restart_each_time_gives_the_uninte
     points = []
     for _ in range(5):
         proc = _start(tmp_path)
-        # past the imports (the first kill: past the first checkpoint), then a random point in a
-        # fifth of a full run's time: each restart resumes and gets a little further
-        _wait_for_a_checkpoint(tmp_path, proc) if not points else time.sleep(4)
+        # past the imports and one new checkpoint, then a random point in a fifth of a full run's
+        # time: each restart resumes and gets a little further
+        _wait_for_a_checkpoint(tmp_path, proc)
         points.append(rng.uniform(0.0, 0.2 * seconds))
         time.sleep(points[-1])
         assert proc.poll() is None, f"the run finished before kill {len(points)} (points {points})"
         proc.kill()
         proc.communicate()
         assert proc.returncode == -signal.SIGKILL
+    final = _start(tmp_path)
+    out, err = final.communicate(timeout=300)
+    assert final.returncode == 0, err[-3000:]
+    _same_runs(tmp_path, outdir)
+
+
+@pytest.mark.slow
+def test_sigterm_and_sigint_at_five_random_points_each_stop_cleanly_and_end_identical(
+    tmp_path, uninterrupted
+):
+    outdir, seconds = uninterrupted
+    rng = random.Random(16122026)
+    for i in range(5):
+        sig = (signal.SIGTERM, signal.SIGINT)[i % 2]
+        proc = _start(tmp_path)
+        _wait_for_a_checkpoint(tmp_path, proc)  # a signal before the handlers exist is no clean stop
+        time.sleep(rng.uniform(0.0, 0.2 * seconds))
+        assert proc.poll() is None, f"the run finished before stop {i + 1}"
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 128 + sig and "stopped cleanly" in err, err[-3000:]
     final = _start(tmp_path)
     out, err = final.communicate(timeout=300)
     assert final.returncode == 0, err[-3000:]
