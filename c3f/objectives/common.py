@@ -285,17 +285,19 @@ class EpisodeTDLoss(LossModule):
         return self.value_network
 
     def _sequence_values(
-        self, td: TensorDictBase, params: TensorDictBase
+        self, td: TensorDictBase, params: TensorDictBase, check: bool = True
     ) -> tuple[TensorDictBase, TensorDictBase]:
         """:meth:`_values` on sequences ``[B, T]`` (time last) in the encoder's sequence mode. (LossModule's
         metaclass also sets that mode for methods named "*loss", but a loss must not depend on a
-        method's name.)"""
+        method's name.) ``check``: :meth:`_check_batch` first (once per loss call: the target
+        network's pass over the same batch skips it)."""
         if td.batch_dims < 2:
             raise ValueError(
                 f"the input has batch size {tuple(td.batch_size)}; expected sequences [B, T] "
                 "(time last), e.g. whole episodes from a replay buffer"
             )
-        self._check_batch(td)
+        if check:
+            self._check_batch(td)
         with set_recurrent_mode(True):
             return self._values(td, params)
 
@@ -349,7 +351,10 @@ class EpisodeTDLoss(LossModule):
             if target_params is None:
                 bootstrap_params, target_next = params, online_next
             else:
-                bootstrap_params, target_next = target_params, self._sequence_values(td, target_params)[1]
+                bootstrap_params, target_next = (
+                    target_params,
+                    self._sequence_values(td, target_params, check=False)[1],
+                )
         available = _unmask_padding(
             td.get("next").get(self.tensor_keys.action_mask, None), td.get(self.tensor_keys.mask, None)
         )
