@@ -20,7 +20,15 @@ from typing import Any, NamedTuple
 
 from torchrl.envs import EnvBase
 
-__all__ = ["EntitySlots", "EnvSizes", "env_sizes", "episode_limit", "observation_entities"]
+__all__ = [
+    "EntitySlots",
+    "EnvSizes",
+    "check_world_seeds",
+    "env_sizes",
+    "episode_limit",
+    "observation_entities",
+    "seed_worlds",
+]
 
 
 class EnvSizes(NamedTuple):
@@ -94,3 +102,31 @@ def observation_entities(env: EnvBase) -> dict[str, EntitySlots]:
         f"env={type(env).__name__} has no observation_entities(); expected an env family that describes "
         "its observation as entity blocks (navigation, skirmish)"
     )
+
+
+def check_world_seeds(seeds: Any, worlds: int) -> list[int]:
+    """``seeds`` as a list of ``worlds`` ints (one per world of a batched env), or a ``ValueError``
+    naming it."""
+    ok = isinstance(seeds, (list, tuple)) and len(seeds) == worlds
+    ok = ok and all(isinstance(s, numbers.Integral) and not isinstance(s, bool) for s in seeds)
+    if not ok:
+        raise ValueError(f"seeds={seeds!r}; expected a list of {worlds} ints, one per world")
+    return [int(s) for s in seeds]
+
+
+def seed_worlds(env: EnvBase, seeds: list[int]) -> None:
+    """Seeds world ``b`` of the batched c3f ``env`` (a transformed one too) with ``seeds[b]``,
+    as ``set_seed(s)`` seeds it with ``s + b``: so that one env can hold the worlds of several
+    runs (:class:`c3f.meta.PopulationTrainer`). Takes effect from the next reset.
+
+    Raises:
+        ValueError: ``env`` has no per-world seeding (``set_world_seeds``), or ``seeds`` is no list
+            of one int per world.
+    """
+    base = getattr(env, "base_env", env)
+    if not callable(getattr(base, "set_world_seeds", None)):
+        raise ValueError(
+            f"env is a {type(base).__name__}, which cannot seed its worlds one by one; expected a c3f "
+            "env (navigation, skirmish, matrix) or one with set_world_seeds(seeds)"
+        )
+    base.set_world_seeds(check_world_seeds(seeds, max(1, base.batch_size.numel())))

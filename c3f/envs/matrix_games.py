@@ -168,3 +168,7 @@ class MatrixGameEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         # Deterministic game: nothing to seed.
         return None
+
+    def set_world_seeds(self, seeds: list[int]) -> None:
+        """Nothing to seed (see :func:`c3f.envs.conventions.seed_worlds`)."""
+        return None

@@ -40,13 +40,15 @@ Examples:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import numbers
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
 import pymunk
 import pymunk.batch as pmb
 
+from c3f.envs.conventions import check_world_seeds
 from c3f.envs.navigation.config import (
     ROBOT_TYPES,
     TYPE_NAMES,
@@ -219,12 +221,13 @@ class NavigationCore:
         self.seed(seed)
 
     # -- seeding and reset -----------------------------------------------------------------------
-    def seed(self, seed: int | None) -> None:
-        """Re-seeds the per-env generators (env ``b`` gets ``seed + b``); takes effect from the next
-        draw, i.e. the next :meth:`reset`.
+    def seed(self, seed: int | Sequence[int] | None) -> None:
+        """Re-seeds the per-env generators (env ``b`` gets ``seed + b``, or ``seed[b]`` given one
+        seed per env); takes effect from the next draw, i.e. the next :meth:`reset`.
 
         Args:
-            seed: any int (taken modulo 2**64), or ``None`` for fresh OS entropy.
+            seed: any int (taken modulo 2**64), a sequence of ``num_envs`` ints, or ``None`` for
+                fresh OS entropy.
 
         Examples:
             >>> from c3f.envs.navigation.tasks import TASKS
@@ -236,6 +239,9 @@ class NavigationCore:
         if seed is None:
             root = np.random.SeedSequence()
             self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
+        elif not isinstance(seed, numbers.Integral):
+            seeds = check_world_seeds(seed, self.num_envs)
+            self._rngs = [np.random.default_rng(s % 2**64) for s in seeds]
         else:
             self._rngs = [np.random.default_rng((int(seed) + i) % 2**64) for i in range(self.num_envs)]
 

@@ -237,6 +237,10 @@ class NavigationEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self.core.seed(seed)
 
+    def set_world_seeds(self, seeds: list[int]) -> None:
+        """Seeds world ``b`` with ``seeds[b]`` (see :func:`c3f.envs.conventions.seed_worlds`)."""
+        self.core.seed(list(seeds))
+
     # -- pictures --------------------------------------------------------------------------------
     def observation_entities(self) -> dict:
         """The observation as entity blocks: :meth:`NavigationConfig.observation_entities`."""

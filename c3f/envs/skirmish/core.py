@@ -55,10 +55,11 @@ Examples:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 
-from c3f.envs.conventions import EntitySlots
+from c3f.envs.conventions import EntitySlots, check_world_seeds
 from c3f.envs.skirmish.scenario import SkirmishScenario
 from c3f.envs.skirmish.units import (
     GAME_LOOPS_PER_SECOND,
@@ -351,11 +352,13 @@ class SkirmishCore:
         self.won = torch.zeros(b, dtype=torch.bool, device=dev)
 
     # ------------------------------------------------------------------ seeding and reset
-    def seed(self, seed: int) -> None:
-        """Seeds battle ``b``'s private generator with ``seed + b``.
+    def seed(self, seed: int | Sequence[int]) -> None:
+        """Seeds battle ``b``'s private generator with ``seed + b`` (or ``seed[b]``, given one seed
+        per battle).
 
         Args:
-            seed: an int; negative seeds and seeds above 2**63 are folded into range.
+            seed: an int, or a sequence of ``batch_size`` ints; negative seeds and seeds above
+                2**63 are folded into range.
 
         Examples:
             >>> from c3f.envs.skirmish.scenario import SkirmishScenario
@@ -364,12 +367,16 @@ class SkirmishCore:
             >>> torch.equal(a.pos[1], b.pos[0])  # battle 1 of seed 7 is battle 0 of seed 8
             True
         """
-        if not isinstance(seed, int) or isinstance(seed, bool):
-            raise ValueError(f"seed={seed!r}; expected an int")
+        if isinstance(seed, (list, tuple)):
+            seeds = check_world_seeds(seed, self.batch_size)
+        elif isinstance(seed, int) and not isinstance(seed, bool):
+            seeds = [seed + b for b in range(self.batch_size)]
+        else:
+            raise ValueError(f"seed={seed!r}; expected an int or a list of {self.batch_size} ints")
         self._generators = []
-        for b in range(self.batch_size):
+        for s in seeds:
             g = torch.Generator(device=self.device)
-            g.manual_seed((seed + b) % (2**63))
+            g.manual_seed(s % (2**63))
             self._generators.append(g)
 
     @property

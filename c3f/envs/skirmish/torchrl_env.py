@@ -185,6 +185,10 @@ class SkirmishEnv(EnvBase):
         if seed is not None:
             self.core.seed(int(seed))
 
+    def set_world_seeds(self, seeds: list[int]) -> None:
+        """Seeds world ``b`` with ``seeds[b]`` (see :func:`c3f.envs.conventions.seed_worlds`)."""
+        self.core.seed(list(seeds))
+
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Writes uniformly random *available* actions (from ``("agents", "action_mask")``).
 
