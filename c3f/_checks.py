@@ -8,6 +8,8 @@ import numbers
 from collections.abc import Callable
 from typing import Any
 
+import torch
+
 
 def check(name: str, value: Any, ok: bool, expected: str) -> None:
     """Raises ``ValueError("<name>=<value!r>; expected <expected>")`` unless ``ok``."""
@@ -49,3 +51,10 @@ def check_fields(config: Any, kind: str, *names: str) -> None:
     for name in names:
         value = getattr(config, name)
         check(name, value, ok(value), expected)
+
+
+def values_checkable() -> bool:
+    """Whether checks on tensor *values* may run here: not inside a ``torch.func`` transform
+    (``vmap``), where data-dependent control flow is impossible. A caller that vmaps c3f's
+    modules (:class:`c3f.meta.PopulationTrainer`) checks the stacked inputs once, outside."""
+    return torch._C._functorch.peek_interpreter_stack() is None

@@ -20,6 +20,8 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
+from c3f._checks import values_checkable
+
 __all__ = ["MultiAgentGRUEncoder", "RecurrentAgentEncoder"]
 
 
@@ -123,7 +125,10 @@ class RecurrentAgentEncoder(TensorDictModuleBase):
                 h = h0.select(t_dim, 0).to(x.dtype)
             if is_init is not None:
                 h = h.masked_fill(is_init.select(t_dim, 0).unsqueeze(-1), 0.0)
-            if is_init is None or not is_init.narrow(t_dim, 1, is_init.shape[t_dim] - 1).any():
+            # Whether a reset lies inside the sequence is data-dependent: under vmap, step always.
+            if is_init is None or (
+                values_checkable() and not is_init.narrow(t_dim, 1, is_init.shape[t_dim] - 1).any()
+            ):
                 out, states = self._unroll(x, h, t_dim)
             else:
                 outs, hs = [], []
@@ -178,7 +183,11 @@ class MultiAgentGRUEncoder(RecurrentAgentEncoder):
         return torch.relu(self.embed(super()._inputs(tensordict)))
 
     def _step(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])).view(h.shape)
+        if not values_checkable():
+            # vmap has no batching rule for gru_cell (it would loop over the batch): its formula.
+            h = _gru_cell(self.cell, x, h)
+        else:
+            h = self.cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1])).view(h.shape)
         return h, h
 
     def _unroll(self, x: torch.Tensor, h: torch.Tensor, t_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -196,6 +205,17 @@ class MultiAgentGRUEncoder(RecurrentAgentEncoder):
             )
         out = out.reshape(shape[:-1] + (self.hidden_size,)).movedim(0, t_dim)
         return out, out
+
+
+def _gru_cell(cell: nn.GRUCell, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """``nn.GRUCell``'s update (gates r, z, n in its weights' order) in plain ops."""
+    gi = nn.functional.linear(x, cell.weight_ih, cell.bias_ih)
+    gh = nn.functional.linear(h, cell.weight_hh, cell.bias_hh)
+    i_r, i_z, i_n = gi.chunk(3, -1)
+    h_r, h_z, h_n = gh.chunk(3, -1)
+    r, z = torch.sigmoid(i_r + h_r), torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    return n + z * (h - n)
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:

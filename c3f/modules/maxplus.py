@@ -19,6 +19,7 @@ import math
 
 import torch
 
+from c3f._checks import values_checkable
 from c3f.modules.graph import CoordinationGraph
 
 __all__ = ["brute_force_argmax", "joint_q", "max_plus"]
@@ -105,6 +106,8 @@ def _check_finite(
 ) -> None:
     """Utilities finite at the available actions, payoffs finite: a NaN or an infinity would
     otherwise decide the argmax silently (NaN compares false, so argmax returns action 0)."""
+    if not values_checkable():
+        return
     bad = ~torch.isfinite(utilities)
     if action_mask is not None:
         bad &= action_mask
@@ -123,6 +126,8 @@ def _check_finite(
 
 
 def _check_action_range(actions: torch.Tensor, n_actions: int) -> None:
+    if not values_checkable():
+        return
     bad = (actions < 0) | (actions >= n_actions)
     if bool(bad.any()):
         at = _first_bad(bad)
@@ -133,6 +138,8 @@ def _check_action_range(actions: torch.Tensor, n_actions: int) -> None:
 
 
 def _check_some_action_available(action_mask: torch.Tensor | None) -> None:
+    if not values_checkable():
+        return
     if action_mask is not None and not bool(action_mask.any(-1).all()):
         where = (~action_mask.any(-1)).nonzero()[0].tolist()
         raise ValueError(

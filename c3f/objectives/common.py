@@ -21,6 +21,8 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, default_value_kwargs, distance_loss
 from torchrl.objectives.value import TD0Estimator, TD1Estimator, TDLambdaEstimator
 
+from c3f._checks import values_checkable
+
 __all__ = ["EpisodeTDLoss", "NStepEstimator", "masked_td_loss", "n_step_target"]
 
 LOSS_FUNCTIONS = ("l2", "smooth_l1", "l1")
@@ -296,7 +298,7 @@ class EpisodeTDLoss(LossModule):
                 f"the input has batch size {tuple(td.batch_size)}; expected sequences [B, T] "
                 "(time last), e.g. whole episodes from a replay buffer"
             )
-        if check:
+        if check and values_checkable():  # under vmap the caller checks the stacked batch
             self._check_batch(td)
         with set_recurrent_mode(True):
             return self._values(td, params)
@@ -407,12 +409,14 @@ def td_summary(
 ) -> TensorDict:
     """The loss's output: ``loss`` and, over valid steps, ``td_error_abs``, ``q_value``, ``target_value``."""
     with torch.no_grad():
-        valid = torch.ones_like(q_taken, dtype=torch.bool) if mask is None else mask.expand_as(q_taken)
+        # Means over valid steps as weighted sums, not boolean indexing: the same under vmap.
+        valid = torch.ones_like(q_taken) if mask is None else mask.expand_as(q_taken).to(q_taken.dtype)
+        count = valid.sum()
         return TensorDict(
             loss=loss,
-            td_error_abs=(q_taken - target).abs()[valid].mean(),
-            q_value=q_taken[valid].mean(),
-            target_value=target[valid].mean(),
+            td_error_abs=((q_taken - target).abs() * valid).sum() / count,
+            q_value=(q_taken * valid).sum() / count,
+            target_value=(target * valid).sum() / count,
         )
 
 

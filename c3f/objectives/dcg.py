@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from c3f._checks import is_real
+from c3f._checks import is_real, values_checkable
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency
 from c3f.modules.maxplus import joint_q, max_plus
 from c3f.modules.network import DCGValueNetwork
@@ -148,7 +148,7 @@ def dcg_loss(
     if state_value is not None:
         q_taken = q_taken + _step_shaped("state_value", state_value, batch)
     rewards = _step_shaped("rewards", rewards, batch)
-    if not rewards.is_floating_point() or not bool(torch.isfinite(rewards).all()):
+    if not rewards.is_floating_point() or (values_checkable() and not bool(torch.isfinite(rewards).all())):
         raise ValueError(f"rewards has dtype {rewards.dtype} or non-finite values; expected finite floats")
     terminated = _step_shaped("terminated", terminated, batch)
     if terminated.dtype != torch.bool:

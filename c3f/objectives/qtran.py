@@ -141,7 +141,8 @@ class QTranLoss(EpisodeTDLoss):
         return groups
 
     def _joint(self, params: TensorDictBase, state, history, actions: torch.Tensor):
-        onehot = nn.functional.one_hot(actions, self.n_actions)
+        # Comparison, not F.one_hot: that checks the indices' values, which vmap cannot.
+        onehot = (actions.unsqueeze(-1) == torch.arange(self.n_actions, device=actions.device)).long()
         with params.to_module(self.value_network):
             return self.value_network.mixer(state, history, onehot)
 
