@@ -6,7 +6,8 @@ meta-testing orchestration builds on them. :mod:`c3f.meta.training` runs one tra
 sub-task (:class:`SubTaskTrainer`, with resumable checkpoints) of an algorithm of
 :mod:`c3f.algorithms` under a :class:`TrainerConfig`.
 :mod:`c3f.meta.learner`'s :class:`MetaLearner` runs meta-training, the meta-update and
-meta-testing (and the sequential-transfer baseline) over a task sequence.
+meta-testing (and the sequential-transfer baseline) over a task sequence. :mod:`c3f.meta.population`'s
+:class:`PopulationTrainer` trains S seeds of one run as one batched run.
 """
 
 from c3f.meta.learner import FineTuneResult, MetaLearner, MetaResult, TransferResult
@@ -20,6 +21,7 @@ from c3f.meta.maml import (
     parameter_group_map,
     reptile_update,
 )
+from c3f.meta.population import PopulationTrainer
 from c3f.meta.training import (
     RunResult,
     SubTaskTrainer,
@@ -31,6 +33,7 @@ from c3f.meta.training import (
 )
 
 __all__ = [
+    "PopulationTrainer",
     "FineTuneResult",
     "RunResult",
     "TransferResult",

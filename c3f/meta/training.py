@@ -197,13 +197,17 @@ class RunResult:
 
 class _SubsetSampler(RandomSampler):
     """A uniformly random subset of stored episodes (without replacement within a batch, as the
-    reference samples), drawn with the torch global RNG; stateless."""
+    reference samples), drawn with ``generator`` (default: the torch global RNG); stateless."""
+
+    def __init__(self, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.generator = generator
 
     def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         n = len(storage)
         if batch_size > n:
             raise RuntimeError(f"cannot sample {batch_size} episodes from {n} stored")
-        return torch.randperm(n)[:batch_size], {}
+        return torch.randperm(n, generator=self.generator)[:batch_size], {}
 
 
 def derive_seed(seed: int, *path: int) -> int:
@@ -225,6 +229,64 @@ def episode_seed(seed: int, episode: int) -> int:
         True
     """
     return derive_seed(seed, episode)
+
+
+def replay_buffer(config: TrainerConfig, generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
+    """An empty replay of ``config.buffer_episodes`` episodes (FIFO), sampling ``batch_episodes``
+    distinct ones per batch with ``generator`` (default: the torch global RNG)."""
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(config.buffer_episodes),
+        sampler=_SubsetSampler(generator),
+        batch_size=config.batch_episodes,
+    )
+
+
+def replay_item(
+    episode: TensorDictBase, parts: Components, config: TrainerConfig, gamma: float, pad_to: int
+) -> TensorDictBase:
+    """One episode ``[T_e]`` as a run stores it: what ``parts.loss`` reads (+ mask, truncated), the
+    learning signal of ``config`` (shaped with ``gamma``, scaled, shifted), padded to ``pad_to``."""
+    loss = parts.loss
+    recurrent = [(key,) if isinstance(key, str) else tuple(key) for key in parts.recurrent_keys]
+    recomputed = (*recurrent, *[("next", *key) for key in recurrent])
+    # Only what the loss reads (+ mask, truncated): about half of the collected keys. The
+    # recurrent states are left out too: every item starts at a reset (is_init at t = 0), from
+    # which the loss's encoder recomputes them.
+    item = episode.select(*loss.in_keys, *_EXTRA_KEYS, strict=False).exclude(*recomputed)
+    reward = item.get(("next", "reward"))
+    if config.potential_shaping:
+        phi, next_phi = episode.get(POTENTIAL_KEY), episode.get(("next", POTENTIAL_KEY))
+        next_phi = torch.where(episode.get(("next", "terminated")), 0.0, next_phi)
+        reward = reward + config.potential_shaping * (gamma * next_phi - phi)
+    if config.reward_scale != 1.0 or config.reward_loc != 0.0:
+        reward = reward * config.reward_scale + config.reward_loc
+    item.set(("next", "reward"), reward)
+    length = episode.shape[0]
+    return pad(item, [0, pad_to - length]) if length < pad_to else item
+
+
+def run_fingerprint(
+    tasks: Sequence[Any],
+    algorithm: Algorithm,
+    config: TrainerConfig,
+    seed: Any,
+    episode_limit: int | None,
+    init_params: TensorDictBase | Mapping | None,
+) -> str:
+    """What makes two runs the same run (a checkpoint of one resumes the other): the tasks, the
+    algorithm and its config, the trainer config, the seed(s), the episode limit and the initial
+    parameters."""
+    # dataclass reprs (Task, the configs) are the same in every process; a bare callable's is not
+    names = [repr(t) if dataclasses.is_dataclass(t) else getattr(t, "__qualname__", "") for t in tasks]
+    digest = hashlib.sha1(
+        repr((names, algorithm.name, algorithm.config, config, seed, episode_limit)).encode()
+    )
+    if init_params is not None:
+        init = init_params if isinstance(init_params, TensorDictBase) else TensorDict(dict(init_params))
+        for key in sorted(init.keys(True, True), key=str):
+            digest.update(str(key).encode())
+            digest.update(init.get(key).detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
 
 
 def _plain(td: TensorDictBase) -> dict:
@@ -432,26 +494,9 @@ class SubTaskTrainer:
         algorithm and its config, the trainer config, the seed, the episode limit and the initial
         parameters. Not ``episodes`` (a run may be continued further) or the checkpoint interval."""
         if getattr(self, "_fingerprint", None) is None:
-            # dataclass reprs (Task, the configs) are the same in every process; a bare callable's is not
-            tasks = [
-                repr(t) if dataclasses.is_dataclass(t) else getattr(t, "__qualname__", "") for t in self.tasks
-            ]
-            what = (
-                tasks,
-                self.algorithm.name,
-                self.algorithm.config,
-                self.config,
-                self.seed,
-                self.episode_limit,
+            self._fingerprint = run_fingerprint(
+                self.tasks, self.algorithm, self.config, self.seed, self.episode_limit, self.init_params
             )
-            digest = hashlib.sha1(repr(what).encode())
-            if self.init_params is not None:
-                init = self.init_params
-                init = init if isinstance(init, TensorDictBase) else TensorDict(dict(init))
-                for key in sorted(init.keys(True, True), key=str):
-                    digest.update(str(key).encode())
-                    digest.update(init.get(key).detach().cpu().contiguous().numpy().tobytes())
-            self._fingerprint = digest.hexdigest()[:16]
         return self._fingerprint
 
     def _validate(self, state: Any, path: Path) -> None:
@@ -555,13 +600,7 @@ class SubTaskTrainer:
         if self.init_params is not None:
             parts.load_params(self.init_params)
         pad_to = max(limits)
-        recurrent = [(key,) if isinstance(key, str) else tuple(key) for key in parts.recurrent_keys]
-        recomputed = (*recurrent, *[("next", *key) for key in recurrent])
-        buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(cfg.buffer_episodes),
-            sampler=_SubsetSampler(),
-            batch_size=cfg.batch_episodes,
-        )
+        buffer = replay_buffer(cfg)
         collectors = [self._collector(parts, env, limit) for env, limit in zip(envs, limits, strict=True)]
         # The RNG stream of training starts here, after whatever the construction consumed.
         torch.manual_seed(self.seed)
@@ -602,7 +641,9 @@ class SubTaskTrainer:
                     if len(collectors) > 1:
                         row["task"] = float(task)
                     rows.append(row)
-                    buffer.extend(self._replay_item(episode, parts.loss, recomputed, pad_to).unsqueeze(0))
+                    buffer.extend(
+                        replay_item(episode, parts, cfg, self.algorithm.config.gamma, pad_to).unsqueeze(0)
+                    )
                 learned = self._learn(parts, target_updater, buffer, cfg.updates_per_episode * len(lengths))
                 if isinstance(target_updater, HardUpdate):
                     for _ in lengths:  # the hard copy's interval counts episodes
@@ -645,27 +686,6 @@ class SubTaskTrainer:
 
     def _collector(self, parts: Components, env: EnvBase, limit: int) -> Collector:
         return episode_collector(parts, env, limit, self.config.episodes_per_poll)
-
-    def _replay_item(
-        self, episode: TensorDictBase, loss: Any, recomputed: tuple, pad_to: int
-    ) -> TensorDictBase:
-        """One episode ``[T_e]`` as stored: what the loss reads, the learning signal, padding to ``pad_to``."""
-        cfg = self.config
-        # Only what the loss reads (+ mask, truncated): about half of the collected keys. The
-        # recurrent states are left out too: every item starts at a reset (is_init at t = 0), from
-        # which the loss's encoder recomputes them.
-        item = episode.select(*loss.in_keys, *_EXTRA_KEYS, strict=False).exclude(*recomputed)
-        reward = item.get(("next", "reward"))
-        if cfg.potential_shaping:
-            phi, next_phi = episode.get(POTENTIAL_KEY), episode.get(("next", POTENTIAL_KEY))
-            next_phi = torch.where(episode.get(("next", "terminated")), 0.0, next_phi)
-            gamma = self.algorithm.config.gamma
-            reward = reward + cfg.potential_shaping * (gamma * next_phi - phi)
-        if cfg.reward_scale != 1.0 or cfg.reward_loc != 0.0:
-            reward = reward * cfg.reward_scale + cfg.reward_loc
-        item.set(("next", "reward"), reward)
-        length = episode.shape[0]
-        return pad(item, [0, pad_to - length]) if length < pad_to else item
 
     def _learn(self, parts: Components, target_updater, buffer, updates: int) -> dict[str, float]:
         """``updates`` gradient steps (each on ``batch_episodes`` sampled episodes); the mean

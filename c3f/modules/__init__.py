@@ -9,9 +9,11 @@ from c3f.modules.heads import PayoffHead, StateValueHead, UtilityHead
 from c3f.modules.maxplus import brute_force_argmax, joint_q, max_plus
 from c3f.modules.mixers import QMixer, QTranJointNetwork, SumMixer
 from c3f.modules.network import DCGValueNetwork
+from c3f.modules.population import PopulationPolicy
 from c3f.modules.updet import UPDeTAgentNetwork
 
 __all__ = [
+    "PopulationPolicy",
     "CoordinationGraph",
     "DCGActor",
     "DCGValueNetwork",

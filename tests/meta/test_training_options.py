@@ -12,7 +12,7 @@ from torchrl.objectives import HardUpdate, SoftUpdate, ValueEstimators
 from c3f.algorithms import DCG, DCGConfig
 from c3f.envs import make_task
 from c3f.meta import SubTaskTrainer, TrainerConfig, episode_seed, greedy_returns
-from c3f.meta.training import make_target_updater
+from c3f.meta.training import make_target_updater, replay_item
 from c3f.modules import CoordinationGraph, DCGValueNetwork
 from c3f.objectives import DCGLoss
 from c3f.objectives.dcg import n_step_target
@@ -291,7 +291,6 @@ def test_shaped_learning_signal_by_hand():
     gamma is the algorithm's."""
     algorithm = _dcg(gamma=0.5)
     config = _config(potential_shaping=2.0, reward_scale=0.1, reward_loc=-1.0)
-    trainer = SubTaskTrainer(_nav(), algorithm, config, episodes=0, seed=0)
     parts = algorithm.build(_nav().make_env())
     episode = TensorDict(
         {
@@ -308,7 +307,7 @@ def test_shaped_learning_signal_by_hand():
         },
         [3],
     )
-    item = trainer._replay_item(episode, parts.loss, (), 5)
+    item = replay_item(episode, parts, config, algorithm.config.gamma, 5)
     shaped = [10 + 2 * (0.5 * -3 + 4), 20 + 2 * (0.5 * -1 + 3), 30 + 2 * (0 + 1)]
     expected = [x * 0.1 - 1 for x in shaped] + [0.0, 0.0]  # padded to 5
     assert torch.allclose(item["next", "reward"].squeeze(-1), torch.tensor(expected))
