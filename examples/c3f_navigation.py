@@ -47,7 +47,9 @@ episodes per sub-task, 30 meta-test episodes, hidden 16, episodes cut to 20 step
 schedule): about a minute on 2 CPU cores, a smoke test of the whole protocol, not a result.
 ``--paper`` switches to the paper scale: 200 meta-training episodes per sub-task, 150 meta-test
 episodes, GRU hidden size 64, the tasks' own 100-step episodes, 30 seeds (0..29) -- CPU hours per
-method and sequence; ``--jobs 2`` runs two (sequence, seed) pairs at a time. Flags given besides
+method and sequence; ``--jobs 2`` runs two grid jobs -- one per (sequence, algorithm, seed) -- at a time,
+``--backend ray`` runs them as Ray tasks (on a local Ray of ``--jobs`` CPUs, or on the cluster at
+``--address``; a task whose worker dies is retried and resumes from its checkpoints). Flags given besides
 ``--paper`` override its values; ``--methods all`` runs every method of :data:`METHODS`,
 ``--methods table1`` the paper's Table I arms that exist here.
 
@@ -58,6 +60,7 @@ Run:
     python examples/c3f_navigation.py [--sequences 1,2,3,4] [--methods C3F,DCG-transfer] [--seeds 0,1]
         [--paper] [--meta-train-episodes 30] [--meta-test-episodes 30] [--hidden-size 16]
         [--max-steps 20] [--outdir runs/c3f_navigation] [--threads 1] [--jobs 1] [--workers 1] [--wandb]
+        [--backend local|ray] [--address host:port]
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ import json
 import math
 import multiprocessing
 import signal
+import socket
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -131,6 +135,10 @@ METHODS: dict[str, Method] = {
     "IQL-transfer": Method("iql", "transfer"),
     "C3F-QMIX": Method("qmix", "c3f", "maml"),
 }
+#: Where the grid's jobs run (``--backend``).
+BACKENDS = ("local", "ray")
+#: Ray retries a task whose worker died this often (each retry resumes from the checkpoints).
+RAY_RETRIES = 3
 #: ``--methods table1``: the paper's Table I arms.
 TABLE1 = ("C3F", "QMIX-transfer", "QTRAN-transfer", "DCG-transfer", "UPDeT-transfer")
 
@@ -175,7 +183,11 @@ class Config:
     checkpoint_every: int = 10  # episodes between the checkpoints of every training run
     outdir: str = "runs/c3f_navigation"
     threads: int = 1  # torch intra-op threads per process; tiny networks run fastest on one
-    jobs: int = 1  # (sequence, seed) pairs run in this many processes at once
+    jobs: int = 1  # grid jobs (sequence, algorithm, seed) run in this many processes at once
+    backend: str = "local"  # "local": processes on this machine; "ray": Ray tasks (pip install 'c3f[ray]')
+    address: str = (
+        ""  # --backend ray: the cluster to join ("host:port", "auto"); empty: a local Ray of --jobs CPUs
+    )
     workers: int = 1  # MetaLearner worker processes for the independent meta-training sub-tasks
     wandb: bool = False  # also log every phase to torchrl's WandbLogger, offline (files in each run dir)
     paper: bool = False  # the paper-scale configuration (PAPER below)
@@ -261,6 +273,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
                 f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
                 f"--episodes-per-poll {cfg.episodes_per_poll}"
             )
+    if cfg.backend not in BACKENDS:
+        parser.error(f"--backend {cfg.backend!r}; expected one of {list(BACKENDS)}")
+    if cfg.address and cfg.backend != "ray":
+        parser.error(f"--address {cfg.address!r} is for --backend ray; expected --backend ray with it")
     if not 0 <= cfg.fine_tune_eps_start <= 1:  # (False for NaN too)
         parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
     # MAML and FOMAML draw support + query batches of distinct episodes from each run's replay
@@ -348,6 +364,8 @@ def run_dir(cfg: Config) -> Path:
             "outdir",
             "threads",
             "jobs",
+            "backend",
+            "address",
             "workers",
             "wandb",
             "checkpoint_every",
@@ -394,29 +412,116 @@ def _summary(result: ProtocolResult, init_return: float) -> dict:
     }
 
 
-def run_seed_in_worker(cfg: Config, sequence: int, seed: int) -> dict:
-    """:func:`run_seed` in a worker process, which handles the stop signals on its own."""
+def grid(cfg: Config) -> list[tuple[int, str, int]]:
+    """The recipe's jobs: one per (sequence, algorithm, seed). The methods of one algorithm share its
+    runs (one MetaLearner), so they are one job."""
+    algorithms = dict.fromkeys(METHODS[m].algorithm for m in method_list(cfg))
+    return [(k, a, s) for k in sequence_list(cfg) for s in seed_list(cfg) for a in algorithms]
+
+
+def run_job_in_worker(cfg: Config, sequence: int, algorithm: str, seed: int) -> dict:
+    """:func:`run_job` in a worker process, which handles the stop signals on its own."""
+    quiet_third_party_logs()
     with stop_on_signals(forward_to_children=False):
-        return run_seed(cfg, sequence, seed)
+        return run_job(cfg, sequence, algorithm, seed)
 
 
-def run_seed(cfg: Config, sequence: int, seed: int) -> dict:
-    """Every method of ``cfg`` for one sequence and seed: ``{"sequence", "seed", "references": {"stop",
-    "scripted"}, "methods": {label: {"act", "returns", "eval_at", "eval_returns", "eval_params",
-    "init_return"}}}``; the references are the mean returns of the stop and scripted policies on the
-    greedy evaluation's worlds (the same for every method: they depend on the seed only)."""
+def run_job(cfg: Config, sequence: int, algorithm: str, seed: int) -> dict:
+    """Every method of ``cfg`` that trains ``algorithm``, for one sequence and seed: ``{"sequence",
+    "seed", "algorithm", "references": {"stop", "scripted"}, "methods": {label: {"act", "returns",
+    "eval_at", "eval_returns", "eval_params", "init_return"}}}``. The references are the mean
+    returns of the stop and scripted policies on the greedy evaluation's worlds (they depend on
+    the seed only). Resumes from the job's checkpoints under :func:`run_dir`."""
     torch.set_num_threads(cfg.threads)
-    labels = method_list(cfg)
-    out: dict = {"sequence": sequence, "seed": seed, "methods": {}}
-    for algorithm in dict.fromkeys(METHODS[m].algorithm for m in labels):
-        learner = make_learner(cfg, sequence, seed, algorithm)
-        init_return = float(np.mean(learner.evaluate(learner.initial_params())))
-        for label in labels:
-            if METHODS[label].algorithm == algorithm:
-                out["methods"][label] = _summary(METHODS[label].make_protocol().run(learner), init_return)
+    learner = make_learner(cfg, sequence, seed, algorithm)
+    init_return = float(np.mean(learner.evaluate(learner.initial_params())))
+    methods = {
+        label: _summary(METHODS[label].make_protocol().run(learner), init_return)
+        for label in method_list(cfg)
+        if METHODS[label].algorithm == algorithm
+    }
     refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
-    out["references"] = {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")}
-    return out
+    references = {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")}
+    return {
+        "sequence": sequence,
+        "seed": seed,
+        "algorithm": algorithm,
+        "methods": methods,
+        "references": references,
+    }
+
+
+def merge_jobs(cfg: Config, jobs: list[dict]) -> list[dict]:
+    """One result per (sequence, seed), its methods from every algorithm's job, in the grid's order."""
+    merged: dict[tuple[int, int], dict] = {}
+    for job in jobs:
+        out = merged.setdefault(
+            (job["sequence"], job["seed"]),
+            {
+                "sequence": job["sequence"],
+                "seed": job["seed"],
+                "methods": {},
+                "references": job["references"],
+            },
+        )
+        out["methods"].update(job["methods"])
+    return list(merged.values())
+
+
+def run_jobs_locally(cfg: Config, jobs: list[tuple[int, str, int]]) -> list[dict]:
+    if cfg.jobs == 1:
+        return [run_job(cfg, *job) for job in jobs]
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
+        return list(pool.map(run_job_in_worker, [cfg] * len(jobs), *zip(*jobs, strict=True)))
+
+
+def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
+    """Raises SystemExit naming ``--address`` unless something answers there (before Ray is started,
+    so nothing is lost). "auto" is left to Ray, which looks for a cluster on this machine."""
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise SystemExit(
+            f"--address {address!r}; expected host:port (e.g. 10.0.0.5:6379), ray://host:port or auto"
+        )
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as error:
+        raise SystemExit(
+            f"--address {address!r}: no Ray cluster answers there ({error}); start one with "
+            "`ray start --head --port=6379`, or leave --address out for a local Ray"
+        ) from None
+
+
+def run_jobs_on_ray(cfg: Config, jobs: list[tuple[int, str, int]]) -> list[dict]:
+    """Every job as a Ray task (one CPU each). A task whose worker dies is retried by Ray and resumes
+    from the job's checkpoints; a stop signal cancels the tasks, which leave their last checkpoint."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("--backend ray needs Ray: pip install 'c3f[ray]'") from None
+    if cfg.address:
+        check_ray_address(cfg.address)
+        ray.init(address=cfg.address, log_to_driver=True)
+    else:
+        ray.init(num_cpus=cfg.jobs, include_dashboard=False, object_store_memory=256 * 2**20)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
+        pending = [task.remote(cfg, *job) for job in jobs]
+        refs = list(pending)
+        while pending:
+            _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
+            if stop_requested():
+                for ref in pending:
+                    ray.cancel(ref)
+                raise StopRequested(
+                    "stopped the Ray tasks; each keeps its last checkpoint", requested_signal()
+                )
+        return ray.get(refs)
+    finally:
+        ray.shutdown()
 
 
 def normalised(result: dict, method: str) -> np.ndarray:
@@ -446,7 +551,7 @@ def _cell(cfg: Config, values: np.ndarray) -> str:
 
 
 def make_table(cfg: Config, results: list[dict]) -> tuple[list[str], list[list[str]]]:
-    """One row per sequence and method (``results``: :func:`run_seed`'s, every sequence and seed)."""
+    """One row per sequence and method (``results``: :func:`merge_jobs`'s, every sequence and seed)."""
     points = checkpoints(cfg.meta_test_episodes)
     eval_at = results[0]["methods"][method_list(cfg)[0]]["eval_at"]
     greedy_points = sorted({eval_at[nearest_eval(eval_at, p)] for p in points})
@@ -600,20 +705,16 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"c3f navigation: sequence {k} ({', '.join(t.name for t in seq.train_tasks)} -> {seq.test_task.name})"
         )
-    print(f"methods {labels}, seeds {seeds}, {cfg.jobs} job(s)")
-    pairs = [(k, s) for k in sequences for s in seeds]
+    jobs = grid(cfg)
+    print(
+        f"methods {labels}, seeds {seeds}: {len(jobs)} job(s), {cfg.jobs} at a time ({cfg.backend} backend)"
+    )
     start = time.perf_counter()
     # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes.
     try:
         with stop_on_signals():
-            if cfg.jobs > 1:
-                context = multiprocessing.get_context("spawn")
-                with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
-                    results = list(
-                        pool.map(run_seed_in_worker, [cfg] * len(pairs), *zip(*pairs, strict=True))
-                    )
-            else:
-                results = [run_seed(cfg, k, s) for k, s in pairs]
+            run = run_jobs_on_ray if cfg.backend == "ray" else run_jobs_locally
+            results = merge_jobs(cfg, run(cfg, jobs))
     except (StopRequested, BrokenProcessPool) as stop:
         if not isinstance(stop, StopRequested) and not stop_requested():
             raise  # a worker died on its own
@@ -622,7 +723,7 @@ def main(argv: list[str] | None = None) -> None:
     for result in results:
         final = {m: round(a["returns"][-1], 2) for m, a in result["methods"].items()}
         print(f"sequence {result['sequence']} seed {result['seed']}: last meta-test training returns {final}")
-    print(f"{len(pairs)} (sequence, seed) pair(s) in {time.perf_counter() - start:.1f} s")
+    print(f"{len(jobs)} job(s) in {time.perf_counter() - start:.1f} s")
     header, rows = make_table(cfg, results)
     text = write_table(cfg, header, rows, outdir)
     for k in sequences:

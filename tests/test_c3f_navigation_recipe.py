@@ -118,6 +118,33 @@ def test_seeds_in_parallel_jobs_give_the_same_table(tmp_path):
     assert tables[0] == tables[1]
 
 
+def _table_but_act(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        return [row[:2] + row[3:] for row in csv.reader(f)]
+
+
+def test_the_ray_backend_gives_the_local_table(tmp_path):
+    pytest.importorskip("ray")
+    # Two algorithms over two seeds: four grid jobs on a local Ray of 2 CPUs.
+    args = [*TINY, "--seeds", "0,1", "--methods", "C3F,QMIX-transfer"]
+    local = _run(*args, "--outdir", str(tmp_path / "local"))
+    assert local.returncode == 0, local.stderr[-3000:]
+    ray = _run(*args, "--backend", "ray", "--jobs", "2", "--outdir", str(tmp_path / "ray"))
+    assert ray.returncode == 0, ray.stderr[-3000:]
+    assert "4 job(s), 2 at a time (ray backend)" in ray.stdout
+    assert _table_but_act(tmp_path / "ray" / "table.csv") == _table_but_act(tmp_path / "local" / "table.csv")
+
+
+def test_a_ray_address_that_does_not_answer_is_refused_before_anything_runs(tmp_path):
+    pytest.importorskip("ray")
+    result = _run(
+        *TINY, "--seeds", "0", "--backend", "ray", "--address", "127.0.0.1:9", "--outdir", str(tmp_path)
+    )
+    assert result.returncode != 0
+    assert "--address '127.0.0.1:9': no Ray cluster answers there" in result.stderr
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "table.csv").exists()
+
+
 def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path):
     methods = "C3F,C3F-Reptile,DCG-scratch,QMIX-transfer,C3F-QMIX"
     args = [*TINY, "--seeds", "0", "--sequences", "1,2", "--methods", methods, "--outdir", str(tmp_path)]
@@ -159,6 +186,8 @@ def _recipe():
     "argv, message",
     [
         (["--jobs", "0"], "--jobs 0; expected an int >= 1"),
+        (["--backend", "dask"], "--backend 'dask'; expected one of ['local', 'ray']"),
+        (["--address", "10.0.0.5:6379"], "--address '10.0.0.5:6379' is for --backend ray"),
         (["--seeds", "a,b"], "--seeds 'a,b'; expected comma-separated ints"),
         (["--seeds", "-1"], "--seeds '-1'; expected comma-separated ints >= 0"),
         (["--sequences", "5"], "--sequences '5'; expected comma-separated sequences in 1..4"),

@@ -217,3 +217,41 @@ def test_sigterm_and_sigint_at_five_random_points_each_stop_cleanly_and_end_iden
     out, err = final.communicate(timeout=300)
     assert final.returncode == 0, err[-3000:]
     _same_runs(tmp_path, outdir)
+
+
+# -- a lost Ray worker --------------------------------------------------------------------------------
+def _ray_task_pids() -> list[int]:
+    """The processes running a grid job as a Ray task (Ray titles them after the task)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if (proc / "cmdline").read_bytes().startswith(b"ray::run_job_in_worker"):
+                    pids.append(int(proc.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.slow
+def test_a_ray_worker_killed_mid_job_is_retried_resumes_and_gives_the_uninterrupted_result(
+    tmp_path, uninterrupted
+):
+    pytest.importorskip("ray")
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, str(RECIPE), *SMALL, "--backend", "ray", "--outdir", str(tmp_path)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    _wait_for_a_checkpoint(tmp_path, proc)
+    pids = _ray_task_pids()
+    assert pids, "no Ray task process found"
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)  # as a node that vanishes: no stop, no last checkpoint
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    _same_runs(tmp_path, uninterrupted[0])
