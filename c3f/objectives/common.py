@@ -363,18 +363,66 @@ class EpisodeTDLoss(LossModule):
         return Bootstrap(bootstrap_params, online_next, target_next, available)
 
     def _values(self, td: TensorDictBase, params: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        """Runs the network with ``params`` over the sequence, then (without gradient) one GRU step
-        further on ``"next"``: the network's outputs at ``t`` and at ``t + 1``."""
+        """Runs the network with ``params`` over the sequence and one step further: the network's
+        outputs at ``t`` and (without gradient) at ``t + 1``.
+
+        Where the sequence is one stream (:meth:`_extended_sequence`: a collected episode always
+        is), one pass over the ``T + 1`` inputs ``x_0, x'_0, ..., x'_{T-1}`` (``x'_t`` the next-step
+        input at ``t``) gives both: half the forward arithmetic of a pass over ``t`` plus a pass
+        over ``"next"``, and the target network (which needs ``t + 1`` only) makes one pass.
+        Otherwise (resets inside the sequence, or under vmap) the two passes."""
         network_input = td.select(*self._network_in_keys, strict=False)
-        network_input.set("next", td.get("next").select(*self._network_in_keys, strict=False))
+        next_input = td.get("next").select(*self._network_in_keys, strict=False)
+        extended = self._extended_sequence(td, network_input, next_input)
         with params.to_module(self.value_network):
             network = self._network()
+            if extended is not None:
+                out = network(extended)
+                t_dim, steps = td.batch_dims - 1, td.shape[-1]
+                at = (slice(None),) * t_dim
+                return out[(*at, slice(0, steps))], out[(*at, slice(1, steps + 1))].detach()
+            network_input.set("next", next_input)
             current = network(network_input)
             # ("next", hidden) now holds the fresh h_t, from which the next observation continues
             # (also across an episode end inside the sequence: h_t is the finished episode's).
             with torch.no_grad(), set_recurrent_mode(False):
                 nxt = network(current.get("next").exclude("is_init"))
         return current, nxt
+
+    def _extended_sequence(
+        self, td: TensorDictBase, network_input: TensorDictBase, next_input: TensorDictBase
+    ) -> TensorDictBase | None:
+        """``[x_0, x'_0, ..., x'_{T-1}]`` (``[*B, T + 1]``), if it is the sequence the network sees:
+        no reset after ``t = 0`` and ``x_{t+1} == x'_t`` at every real step ``t + 1`` (the mask's);
+        else None. Under vmap (no data-dependent check possible) None."""
+        if not values_checkable():
+            return None
+        t_dim, steps = td.batch_dims - 1, td.shape[-1]
+        at = (slice(None),) * t_dim
+        is_init = network_input.get("is_init", None)
+        if is_init is not None and bool(is_init[(*at, slice(1, None))].any()):
+            return None
+        mask = td.get(self.tensor_keys.mask, None)
+        real_next = None if mask is None else mask.reshape(td.shape)[(*at, slice(1, None))]
+        rest = network_input.copy()
+        for key in network_input.keys(True, True):
+            x = network_input.get(key)
+            if _tuple(key) == ("is_init",):
+                rest.set(key, torch.zeros_like(x))
+                continue
+            nx = next_input.get(key, None)
+            if nx is None:  # e.g. a recurrent state: read at t = 0 only
+                continue
+            if steps > 1:
+                differs = x[(*at, slice(1, None))] != nx[(*at, slice(0, steps - 1))]
+                differs = differs.flatten(t_dim + 1).any(-1) if differs.ndim > t_dim + 1 else differs
+                if real_next is not None:
+                    differs &= real_next
+                if bool(differs.any()):
+                    return None
+            rest.set(key, nx)
+        first = network_input[(*at, slice(0, 1))]
+        return torch.cat([first, rest], dim=t_dim)
 
     def functional_loss(
         self,

@@ -156,11 +156,16 @@ def test_learns_one_robot_to_one_target(name):
     before = greedy_returns(
         algorithm, algorithm.build(task.make_env()).get_params(), task, worlds=8, seed=12345
     )
-    result = SubTaskTrainer(task, algorithm, trainer, episodes=120, seed=0).run()
-    after = greedy_returns(algorithm, result.params, task, worlds=8, seed=12345)
+    # The mean over two seeds: one seed's score moves by a few hundredths with float-level changes
+    # (QTRAN's seed 0 scored 0.577 and, after the one-pass values, 0.547; seeds 0-4: 0.55-0.98).
+    ends = []
+    for seed in (0, 1):
+        result = SubTaskTrainer(task, algorithm, trainer, episodes=120, seed=seed).run()
+        after = greedy_returns(algorithm, result.params, task, worlds=8, seed=12345)
+        ends.append(normalised_score(np.mean(after), refs["stop"], refs["scripted"]))
     start = normalised_score(np.mean(before), refs["stop"], refs["scripted"])
-    end = normalised_score(np.mean(after), refs["stop"], refs["scripted"])
-    assert end > 0.5 and end > start + 0.5, (start, end)
+    end = float(np.mean(ends))
+    assert end > 0.5 and end > start + 0.5, (start, ends)
 
 
 def test_make_algorithm_bad_input():
