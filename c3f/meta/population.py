@@ -14,10 +14,11 @@ shares only the machinery:
   slice ``s`` of the gradient is its own run's gradient), per-member gradient clipping and target
   updates.
 
-Why not vmap the loss too: on CPU a vmapped update measured 10-15 % slower than this (under vmap
-the GRU steps through the sequence instead of one fused ``torch.gru`` call); the losses are
-vmap-safe (``c3f._checks.values_checkable``), and the test suite checks that vmap gives the
-same gradients.
+Why not ``vmap(grad(loss))``: on this 2-core CPU it measured 0.24 s per member-update against
+0.12 s for the summed loss (S = 10, DCG at width 64, [16, 100] batches of navigation task I):
+``torch.func.grad`` alone costs more than autograd here, and under vmap the GRU steps through the
+sequence instead of one fused ``torch.gru`` call. The losses are vmap-safe
+(``c3f._checks.values_checkable``); the tests check that vmap gives the same gradients.
 
 A member's results depend only on its own seed, not on the other members or on S: parameter init
 (``torch.manual_seed(derive_seed(seed, 0))`` then ``algorithm.build``), exploration and replay
