@@ -267,3 +267,37 @@ def test_world_seeds_equal_set_seed(family, name):
     assert (rb[0] == ra[2]).all() and (rb[1] == ra[0]).all()
     with pytest.raises(ValueError, match="expected a list of 2 ints"):
         seed_worlds(b, [1, 2, 3])
+
+
+def test_a_requested_stop_writes_a_checkpoint_and_the_rerun_resumes_exactly(tmp_path):
+    from c3f.checkpoint import read_checkpoint
+    from c3f.stopping import StopRequested, clear_stop, request_stop
+
+    path = tmp_path / "population.pt"
+    full = population("dcg", [0, 1], episodes=8).run()
+
+    def stop_after_episode_2(member, episode, row):
+        if member == 1 and episode == 2:
+            request_stop()
+
+    trainer = PopulationTrainer(
+        TASK,
+        tiny("dcg"),
+        TRAINER,
+        episodes=8,
+        seeds=[0, 1],
+        checkpoint_path=path,
+        checkpoint_every=50,
+        on_episode=stop_after_episode_2,
+    )
+    try:
+        with pytest.raises(StopRequested, match="stopped after episode 6 of 8"):
+            trainer.run()
+    finally:
+        clear_stop()
+    assert read_checkpoint(path)["episode"] == 6  # written because of the stop, not the interval
+    resumed = PopulationTrainer(
+        TASK, tiny("dcg"), TRAINER, episodes=8, seeds=[0, 1], checkpoint_path=path
+    ).run()
+    for a, b in zip(full, resumed, strict=True):
+        assert params_equal(a.params, b.params) and a.episode_returns == b.episode_returns
