@@ -58,6 +58,7 @@ from c3f.meta.training import (
     POTENTIAL_KEY,
     RunResult,
     TrainerConfig,
+    check_run_arguments,
     derive_seed,
     episode_collector,
     episode_seed,
@@ -135,24 +136,8 @@ class PopulationTrainer:
         seeds_ok = isinstance(seeds, (list, tuple)) and len(seeds) >= 1
         seeds_ok = seeds_ok and all(is_int(s) and s >= 0 for s in seeds) and len(set(seeds)) == len(seeds)
         check("seeds", seeds, seeds_ok, "a non-empty list of distinct ints >= 0, one per member (S >= 1)")
-        k = config.episodes_per_poll
-        check("episodes", episodes, is_int(episodes) and episodes >= 0, "an int >= 0")
-        check("episodes", episodes, episodes % k == 0, f"a multiple of episodes_per_poll={k}")
-        check(
-            "checkpoint_every",
-            checkpoint_every,
-            is_int(checkpoint_every) and checkpoint_every >= 1,
-            "an int >= 1",
-        )
-        check(
-            "episode_limit",
-            episode_limit,
-            episode_limit is None or (is_int(episode_limit) and episode_limit >= 1),
-            "None or an int >= 1",
-        )
+        check_run_arguments(config, episodes, checkpoint_every, episode_limit, init_params)
         check("on_episode", on_episode, on_episode is None or callable(on_episode), "None or a callable")
-        if init_params is not None and not isinstance(init_params, (TensorDictBase, Mapping)):
-            raise ValueError(f"init_params is a {type(init_params).__name__}; expected a TensorDict or None")
         if isinstance(init_params, Mapping) and not isinstance(init_params, TensorDictBase):
             init_params = TensorDict(dict(init_params))
         if init_params is not None and init_params.batch_dims not in (0, 1):

@@ -162,6 +162,29 @@ class TrainerConfig:
             )
 
 
+def check_run_arguments(
+    config: TrainerConfig, episodes: Any, checkpoint_every: Any, episode_limit: Any, init_params: Any
+) -> None:
+    """The checks every training run (one run, a population) makes of its budget arguments."""
+    check("episodes", episodes, is_int(episodes) and episodes >= 0, "an int >= 0")
+    k = config.episodes_per_poll
+    check("episodes", episodes, episodes % k == 0, f"a multiple of episodes_per_poll={k}")
+    check(
+        "checkpoint_every",
+        checkpoint_every,
+        is_int(checkpoint_every) and checkpoint_every >= 1,
+        "an int >= 1",
+    )
+    check(
+        "episode_limit",
+        episode_limit,
+        episode_limit is None or (is_int(episode_limit) and episode_limit >= 1),
+        "None or an int >= 1",
+    )
+    if init_params is not None and not isinstance(init_params, (TensorDictBase, Mapping)):
+        raise ValueError(f"init_params is a {type(init_params).__name__}; expected a TensorDict or None")
+
+
 def make_target_updater(loss: Any, config: TrainerConfig) -> HardUpdate | SoftUpdate:
     """The target schedule of ``config`` over ``loss``'s target parameters."""
     if config.target_update == "polyak":
@@ -459,24 +482,8 @@ class SubTaskTrainer:
         check("algorithm", algorithm, isinstance(algorithm, Algorithm), "a c3f.algorithms.Algorithm")
         config = TrainerConfig() if config is None else config
         check("config", config, isinstance(config, TrainerConfig), "a TrainerConfig or None")
-        check("episodes", episodes, is_int(episodes) and episodes >= 0, "an int >= 0")
-        k = config.episodes_per_poll
-        check("episodes", episodes, episodes % k == 0, f"a multiple of episodes_per_poll={k}")
+        check_run_arguments(config, episodes, checkpoint_every, episode_limit, init_params)
         check("seed", seed, is_int(seed) and seed >= 0, "an int >= 0")
-        check(
-            "checkpoint_every",
-            checkpoint_every,
-            is_int(checkpoint_every) and checkpoint_every >= 1,
-            "an int >= 1",
-        )
-        check(
-            "episode_limit",
-            episode_limit,
-            episode_limit is None or (is_int(episode_limit) and episode_limit >= 1),
-            "None or an int >= 1",
-        )
-        if init_params is not None and not isinstance(init_params, (TensorDictBase, Mapping)):
-            raise ValueError(f"init_params is a {type(init_params).__name__}; expected a TensorDict or None")
         self.tasks = tasks
         self._factories = factories
         self.on_episode = on_episode
