@@ -39,7 +39,7 @@ from c3f.envs import make_task
 from c3f.envs.navigation.policies import GreedyAssignmentPolicy, reference_returns
 from c3f.evaluation import normalised_score
 from c3f.meta import SubTaskTrainer, TrainerConfig, greedy_returns
-from c3f.meta.training import episode_collector
+from c3f.meta.training import episode_collector, replay_item
 
 EVAL_WORLDS, EVAL_SEED = 16, 12345
 #: The recipe's settings before the study (paper scale).
@@ -140,15 +140,10 @@ def overestimation(algorithm: DCG, trainer_config: TrainerConfig, state: dict, t
     data = next(iter(collector))
     collector.shutdown()
     # The episodes as the trainer stores them (the learning signal), then TD(1) targets on them.
-    trainer = SubTaskTrainer(task, algorithm, trainer_config, episodes=0, seed=0)
-    (hidden,) = parts.recurrent_keys
-    hidden = (hidden,) if isinstance(hidden, str) else tuple(hidden)
     lengths = data.get(("collector", "mask")).sum(-1).tolist()
+    gamma = algorithm.config.gamma
     items = torch.stack(
-        [
-            trainer._replay_item(data[i, :n], parts.loss, (hidden, ("next", *hidden)), limit)
-            for i, n in enumerate(lengths)
-        ]
+        [replay_item(data[i, :n], parts, trainer_config, gamma, limit) for i, n in enumerate(lengths)]
     )
     parts.loss.make_value_estimator(ValueEstimators.TD1, gamma=algorithm.config.gamma)
     out = parts.loss(items)
