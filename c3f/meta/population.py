@@ -400,7 +400,8 @@ class _StackedLearner:
         self.optimizer.zero_grad()
         torch.stack([out["loss"] for out in outs]).sum().backward()
         with torch.no_grad():
-            grads = [leaf.grad for leaf in self._leaves]
+            # a parameter no loss reached (e.g. DCG's payoffs with one robot) has no gradient
+            grads = [leaf.grad for leaf in self._leaves if leaf.grad is not None]
             norms = torch.stack([g.reshape(S, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
             # clip_grad_norm_'s rule, member by member
             scale = (cfg.grad_clip / (norms + 1e-6)).clamp(max=1.0)

@@ -31,13 +31,18 @@ def tiny(name: str, **config):
     return make_algorithm(name, hidden_size=8, **config)
 
 
-def population(name: str, seeds, episodes: int = 4, config: TrainerConfig = TRAINER, **kwargs):
-    return PopulationTrainer(TASK, tiny(name, **kwargs), config, episodes=episodes, seeds=seeds)
+ONE_ROBOT = make_task("navigation", "1x1").replace_config(max_steps=6)  # DCG: no edge, payoffs unused
 
 
-def member_components(name: str, trainer: PopulationTrainer, s: int, config: TrainerConfig, **kwargs):
+def population(name: str, seeds, episodes: int = 4, config: TrainerConfig = TRAINER, task=TASK, **kwargs):
+    return PopulationTrainer(task, tiny(name, **kwargs), config, episodes=episodes, seeds=seeds)
+
+
+def member_components(
+    name: str, trainer: PopulationTrainer, s: int, config: TrainerConfig, task=TASK, **kwargs
+):
     """A separate run's components holding member ``s``'s parameters and targets (fresh optimiser)."""
-    parts = tiny(name, **kwargs).build(TASK.make_env())
+    parts = tiny(name, **kwargs).build(task.make_env())
     updater = make_target_updater(parts.loss, config)
     parts.params.data.update_(trainer.learner.params[s].detach())
     if parts.target_params is not None:
@@ -45,21 +50,23 @@ def member_components(name: str, trainer: PopulationTrainer, s: int, config: Tra
     return parts, updater
 
 
-@pytest.mark.parametrize("name", NAMES)
-@pytest.mark.parametrize("optimizer", ["rmsprop", "adam"])
-def test_two_updates_equal_separate_runs_updates(name, optimizer):
+@pytest.mark.parametrize(
+    ("name", "optimizer", "task"),
+    [(n, o, TASK) for n in NAMES for o in ("rmsprop", "adam")] + [("dcg", "adam", ONE_ROBOT)],
+)
+def test_two_updates_equal_separate_runs_updates(name, optimizer, task):
     # Episodes 0-3 fill each member's replay; learning is then replayed from the state it had.
     config = TrainerConfig(**{**TRAINER.__dict__, "updates_per_episode": 1})
-    trainer = population(name, [0, 5, 9], episodes=4, config=config, optimizer=optimizer)
+    trainer = population(name, [0, 5, 9], episodes=4, config=config, task=task, optimizer=optimizer)
     results = trainer.run()
     # A fresh learner at the members' current parameters (fresh optimiser state on both sides).
     learner = type(trainer.learner)(
-        tiny(name, optimizer=optimizer).build(TASK.make_env()),
+        tiny(name, optimizer=optimizer).build(task.make_env()),
         [r.params for r in results],
         config,
     )
     trainer.learner = learner
-    separate = [member_components(name, trainer, s, config, optimizer=optimizer) for s in range(3)]
+    separate = [member_components(name, trainer, s, config, task, optimizer=optimizer) for s in range(3)]
     batches = [[r.replay_buffer[:2], r.replay_buffer[2:4]] for r in results]
     for step in range(2):
         stacked_metrics = learner.step([b[step] for b in batches])
@@ -67,7 +74,7 @@ def test_two_updates_equal_separate_runs_updates(name, optimizer):
             buffer = replay_buffer(config)
             buffer.extend(batches[s][step])
             metrics = SubTaskTrainer._learn(
-                SubTaskTrainer(TASK, tiny(name), config, episodes=0, seed=0), parts, updater, buffer, 1
+                SubTaskTrainer(task, tiny(name), config, episodes=0, seed=0), parts, updater, buffer, 1
             )
             expected = torch.tensor([metrics[k] for k in ("loss", "td_error_abs", "q_value", "grad_norm")])
             torch.testing.assert_close(stacked_metrics[s].float(), expected.float(), rtol=1e-4, atol=1e-6)
