@@ -308,3 +308,35 @@ def test_a_requested_stop_writes_a_checkpoint_and_the_rerun_resumes_exactly(tmp_
     ).run()
     for a, b in zip(full, resumed, strict=True):
         assert params_equal(a.params, b.params) and a.episode_returns == b.episode_returns
+
+
+@pytest.mark.slow
+def test_population_members_learn_one_robot_to_one_target_as_separate_runs_do():
+    # The conformance suite's learning check (tests/algorithms/test_conformance.py), per member.
+    import numpy as np
+
+    from c3f.envs.navigation.policies import reference_returns
+    from c3f.evaluation import normalised_score
+    from c3f.meta import greedy_returns
+    from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config
+
+    task = make_task("navigation", "1x1").replace_config(max_steps=30)
+    algorithm = make_algorithm(
+        "dcg", hidden_size=32, **{**navigation_q_learning_settings(), "eps_anneal_steps": 600}
+    )
+    refs = reference_returns(task, episodes=8, seed=12345)
+
+    def score(params):
+        returns = greedy_returns(algorithm, params, task, worlds=8, seed=12345)
+        return normalised_score(np.mean(returns), refs["stop"], refs["scripted"])
+
+    config = navigation_trainer_config(task.config)
+    seeds = [0, 1, 2, 3]
+    starts = [
+        score(r.params) for r in PopulationTrainer(task, algorithm, config, episodes=0, seeds=seeds).run()
+    ]
+    ends = [
+        score(r.params) for r in PopulationTrainer(task, algorithm, config, episodes=120, seeds=seeds).run()
+    ]
+    assert np.mean(ends) > 0.5 and np.mean(ends) > np.mean(starts) + 0.5, (starts, ends)
+    assert min(ends) > 0.3, ends  # every member learns, not just the mean
