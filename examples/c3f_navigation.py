@@ -451,7 +451,7 @@ def run_job(cfg: Config, sequence: int, algorithm: str, seed: int) -> dict:
     }
 
 
-def merge_jobs(cfg: Config, jobs: list[dict]) -> list[dict]:
+def merge_jobs(jobs: list[dict]) -> list[dict]:
     """One result per (sequence, seed), its methods from every algorithm's job, in the grid's order."""
     merged: dict[tuple[int, int], dict] = {}
     for job in jobs:
@@ -507,19 +507,21 @@ def run_jobs_on_ray(cfg: Config, jobs: list[tuple[int, str, int]]) -> list[dict]
         ray.init(address=cfg.address, log_to_driver=True)
     else:
         ray.init(num_cpus=cfg.jobs, include_dashboard=False, object_store_memory=256 * 2**20)
+    # ray.init installs its own SIGTERM handler (it aborts the driver): ours again, over it.
     try:
-        task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
-        pending = [task.remote(cfg, *job) for job in jobs]
-        refs = list(pending)
-        while pending:
-            _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
-            if stop_requested():
-                for ref in pending:
-                    ray.cancel(ref)
-                raise StopRequested(
-                    "stopped the Ray tasks; each keeps its last checkpoint", requested_signal()
-                )
-        return ray.get(refs)
+        with stop_on_signals(forward_to_children=False):
+            task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
+            pending = [task.remote(cfg, *job) for job in jobs]
+            refs = list(pending)
+            while pending:
+                _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
+                if stop_requested():
+                    for ref in pending:
+                        ray.cancel(ref)
+                    raise StopRequested(
+                        "stopped the Ray tasks; each keeps its last checkpoint", requested_signal()
+                    )
+            return ray.get(refs)
     finally:
         ray.shutdown()
 
@@ -714,7 +716,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         with stop_on_signals():
             run = run_jobs_on_ray if cfg.backend == "ray" else run_jobs_locally
-            results = merge_jobs(cfg, run(cfg, jobs))
+            results = merge_jobs(run(cfg, jobs))
     except (StopRequested, BrokenProcessPool) as stop:
         if not isinstance(stop, StopRequested) and not stop_requested():
             raise  # a worker died on its own

@@ -255,3 +255,23 @@ def test_a_ray_worker_killed_mid_job_is_retried_resumes_and_gives_the_uninterrup
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-3000:]
     _same_runs(tmp_path, uninterrupted[0])
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_ray_backend_cleanly_and_the_rerun_gives_the_uninterrupted_result(
+    tmp_path, uninterrupted
+):
+    pytest.importorskip("ray")
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, str(RECIPE), *SMALL, "--backend", "ray", "--outdir", str(tmp_path)]
+    proc = subprocess.Popen(
+        command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    _wait_for_a_checkpoint(tmp_path, proc)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+    assert "stopped cleanly" in err
+    rerun = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    _same_runs(tmp_path, uninterrupted[0])
