@@ -399,7 +399,9 @@ def test_seeds_control_the_spawn_jitter_only():
     a, b, c = (SkirmishCore(scenario, seed=s) for s in (5, 5, 6))
     assert torch.equal(a.pos, b.pos) and not torch.equal(a.pos, c.pos)
     a.reset()
-    assert not torch.equal(a.pos, b.pos), "every reset draws new jitter"
+    assert torch.equal(a.pos, b.pos), "the first reset after construction draws the constructed battle"
+    a.reset()
+    assert not torch.equal(a.pos, b.pos), "every further reset draws new jitter"
     a.seed(5)
     a.reset()
     assert torch.equal(a.pos, b.pos)

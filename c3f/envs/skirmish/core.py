@@ -248,6 +248,10 @@ class SkirmishCore:
         self._allocate()
         self.seed(seed)
         self.reset()
+        # Seed again, so that the first explicit reset draws what this initial one drew (as the
+        # navigation core does): constructing with a seed equals constructing, seeding, resetting,
+        # and both front-ends' first battle after seed s is the same.
+        self.seed(seed)
 
     # ------------------------------------------------------------------ construction
     def _build_constants(self) -> None:
