@@ -130,6 +130,9 @@ def test_torchrl_bad_constructor_arguments_raise():
 
 
 # ---------------------------------------------------------------------------- PettingZoo front-end
+# The last step's infos go to every agent of the episode, the dead too (issue 12: callers read
+# infos["agent_0"]["win"] after agent_0 died). PettingZoo's test only warns on that extra key.
+@pytest.mark.filterwarnings("ignore:Agent was given info but was dead last turn:UserWarning")
 @pytest.mark.parametrize("kwargs", [{}, {"max_allies": 6, "max_enemies": 7}])
 def test_parallel_api(kwargs):
     parallel_api_test(SkirmishParallelEnv("2s3z_vs_2s3z", **kwargs), num_cycles=300)
@@ -354,3 +357,25 @@ def test_cuda_matches_cpu():
         (_, tc), (_, tg) = cpu.step_and_maybe_reset(tc), gpu.step_and_maybe_reset(tg)
         compared += 1
     assert compared >= 20
+
+
+def test_the_last_infos_carry_the_episode_metrics_for_agents_that_died_earlier():
+    # Find a battle (fixed seeds, random available actions) in which agent_0 dies before the end.
+    for seed in range(50):
+        env = SkirmishParallelEnv("2s3z_vs_2s3z")
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        died_early = False
+        while env.agents:
+            obs = env._observations(env.agents)
+            actions = {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"]))) for a in env.agents}
+            _, _, terms, truncs, infos = env.step(actions)
+            if env.agents and "agent_0" not in env.agents:
+                died_early = True
+        if died_early:
+            break
+    assert died_early, "no battle in which agent_0 died before the end"
+    assert set(infos) == set(env.possible_agents)
+    metrics = {(i["win"], i["ally_hp_loss"], i["enemy_hp_loss"]) for i in infos.values()}
+    assert len(metrics) == 1  # the team's metrics, the same for every agent
+    assert infos["agent_0"]["win"] in (True, False)

@@ -23,7 +23,8 @@ class SkirmishParallelEnv(ParallelEnv):
     mask format PettingZoo's tests and TorchRL's ``PettingZooWrapper`` read); all agents share the
     team reward. An agent that dies reports ``terminated=True`` that step and then leaves
     ``agents``; a win, a defeat or a draw terminates everybody, the episode limit truncates
-    everybody. Infos carry the episode metrics ``"win"``, ``"ally_hp_loss"`` and ``"enemy_hp_loss"``.
+    everybody. Infos carry the episode metrics ``"win"``, ``"ally_hp_loss"`` and ``"enemy_hp_loss"``;
+    the last step's infos carry them for every agent of the episode, those that died earlier too.
     With TorchRL, wrap it as ``PettingZooWrapper(env, use_mask=True, done_on_any=False)``.
 
     Args:
@@ -198,12 +199,15 @@ class SkirmishParallelEnv(ParallelEnv):
         truncations = {a: truncated and not terminations[a] for a in acting}
         info = self._metrics(bool(out["won"][0]))
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
+        # The episode's last infos go to every agent of the episode, the dead too: the metrics
+        # (win, HP losses) are the team's, and a caller reads them off any agent it knows.
+        informed = acting if self.agents else self.possible_agents
         return (
             self._observations(acting),
             dict.fromkeys(acting, reward),
             terminations,
             truncations,
-            {a: dict(info) for a in acting},
+            {a: dict(info) for a in informed},
         )
 
     def state(self) -> np.ndarray:
