@@ -92,10 +92,10 @@ def test_signals_request_a_stop_and_a_second_one_interrupts_at_once():
 
 
 # -- the recipe in subprocesses ---------------------------------------------------------------------
-def _start(outdir: Path) -> subprocess.Popen:
+def _start(outdir: Path, *flags: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(
-        [sys.executable, str(RECIPE), *SMALL, "--outdir", str(outdir)],
+        [sys.executable, str(RECIPE), *SMALL, *flags, "--outdir", str(outdir)],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
@@ -157,18 +157,28 @@ def uninterrupted(tmp_path_factory):
     return outdir, time.monotonic() - start
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    ("sig", "flags"),
+    [
+        (signal.SIGTERM, ()),
+        pytest.param(signal.SIGINT, (), marks=pytest.mark.slow),
+        # Ray's driver: ray.init's own SIGTERM handler would abort it (exit -6)
+        pytest.param(signal.SIGTERM, ("--backend", "ray"), marks=pytest.mark.slow, id="SIGTERM-ray"),
+    ],
+)
 def test_sigterm_and_sigint_stop_cleanly_and_the_rerun_gives_the_uninterrupted_result(
-    tmp_path, uninterrupted, sig
+    tmp_path, uninterrupted, sig, flags
 ):
-    proc = _start(tmp_path)
+    if flags:
+        pytest.importorskip("ray")
+    proc = _start(tmp_path, *flags)
     _wait_for_a_checkpoint(tmp_path, proc)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + sig, err[-3000:]
     assert "stopped cleanly" in err and "resumes" in err
     assert "Traceback" not in err
-    rerun = _start(tmp_path)
+    rerun = _start(tmp_path, *flags)
     out, err = rerun.communicate(timeout=300)
     assert rerun.returncode == 0, err[-3000:]
     _same_runs(tmp_path, uninterrupted[0])
@@ -238,15 +248,7 @@ def test_a_ray_worker_killed_mid_job_is_retried_resumes_and_gives_the_uninterrup
     tmp_path, uninterrupted
 ):
     pytest.importorskip("ray")
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, str(RECIPE), *SMALL, "--backend", "ray", "--outdir", str(tmp_path)],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = _start(tmp_path, "--backend", "ray")
     _wait_for_a_checkpoint(tmp_path, proc)
     pids = _ray_task_pids()
     assert pids, "no Ray task process found"
@@ -254,24 +256,4 @@ def test_a_ray_worker_killed_mid_job_is_retried_resumes_and_gives_the_uninterrup
         os.kill(pid, signal.SIGKILL)  # as a node that vanishes: no stop, no last checkpoint
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-3000:]
-    _same_runs(tmp_path, uninterrupted[0])
-
-
-@pytest.mark.slow
-def test_sigterm_stops_the_ray_backend_cleanly_and_the_rerun_gives_the_uninterrupted_result(
-    tmp_path, uninterrupted
-):
-    pytest.importorskip("ray")
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    command = [sys.executable, str(RECIPE), *SMALL, "--backend", "ray", "--outdir", str(tmp_path)]
-    proc = subprocess.Popen(
-        command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-    _wait_for_a_checkpoint(tmp_path, proc)
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
-    assert "stopped cleanly" in err
-    rerun = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stderr[-3000:]
     _same_runs(tmp_path, uninterrupted[0])
