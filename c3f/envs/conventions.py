@@ -129,4 +129,4 @@ def seed_worlds(env: EnvBase, seeds: list[int]) -> None:
             f"env is a {type(base).__name__}, which cannot seed its worlds one by one; expected a c3f "
             "env (navigation, skirmish, matrix) or one with set_world_seeds(seeds)"
         )
-    base.set_world_seeds(check_world_seeds(seeds, max(1, base.batch_size.numel())))
+    base.set_world_seeds(check_world_seeds(seeds, base.batch_size.numel()))  # [] has one world

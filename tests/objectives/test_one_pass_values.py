@@ -2,6 +2,8 @@
 give -- the sequence at ``t``, then one step on ``"next"`` -- and falls back to them where the
 sequence is not one stream."""
 
+from contextlib import contextmanager
+
 import pytest
 import torch
 
@@ -18,14 +20,21 @@ def _tuple(key):
     return (key,) if isinstance(key, str) else tuple(key)
 
 
-def _two_passes(loss, td, params):
-    """The two-pass reference: what ``_values`` computes when the one pass does not apply."""
-    network_input = td.select(*loss._network_in_keys, strict=False)
-    next_input = td.get("next").select(*loss._network_in_keys, strict=False)
+def _inputs(loss, td):
+    """The network's inputs at ``t`` and at ``t + 1``, as ``_values`` selects them."""
+    return (
+        td.select(*loss._network_in_keys, strict=False),
+        td.get("next").select(*loss._network_in_keys, strict=False),
+    )
+
+
+@contextmanager
+def _two_passes_only(loss):
+    """The two-pass reference: ``_values`` as it runs where the one pass does not apply."""
     original = type(loss)._extended_sequence
+    type(loss)._extended_sequence = lambda self, *args: None
     try:
-        type(loss)._extended_sequence = lambda self, *args: None
-        return loss._sequence_values(td, params), (network_input, next_input)
+        yield
     finally:
         type(loss)._extended_sequence = original
 
@@ -42,9 +51,10 @@ def setup(request):
 
 def test_one_pass_equals_two_passes(setup):
     loss, batch, params = setup
-    assert loss._extended_sequence(batch, *_two_passes(loss, batch, params)[1]) is not None
+    assert loss._extended_sequence(batch, *_inputs(loss, batch)) is not None
     current, nxt = loss._sequence_values(batch, params)
-    (ref_current, ref_next), _ = _two_passes(loss, batch, params)
+    with _two_passes_only(loss):
+        ref_current, ref_next = loss._sequence_values(batch, params)
     mask = batch.get(("collector", "mask"))
     inputs = {_tuple(k) for k in loss._network_in_keys}
     outputs = [k for k in ref_current.keys(True, True) if _tuple(k) not in inputs and _tuple(k)[0] != "next"]
@@ -55,19 +65,14 @@ def test_one_pass_equals_two_passes(setup):
         assert not nxt.get(key).requires_grad
     # and so the loss
     one = loss.functional_loss(batch, params, params)
-    original = type(loss)._extended_sequence
-    try:
-        type(loss)._extended_sequence = lambda self, *args: None
+    with _two_passes_only(loss):
         two = loss.functional_loss(batch, params, params)
-    finally:
-        type(loss)._extended_sequence = original
     torch.testing.assert_close(one["loss"], two["loss"], rtol=1e-5, atol=1e-6)
 
 
 def test_a_reset_inside_or_a_broken_stream_falls_back(setup):
     loss, batch, params = setup
-    network_input = batch.select(*loss._network_in_keys, strict=False)
-    next_input = batch.get("next").select(*loss._network_in_keys, strict=False)
+    network_input, next_input = _inputs(loss, batch)
     reset = network_input.clone()
     reset["is_init"][:, 2] = True
     assert loss._extended_sequence(batch, reset, next_input) is None
