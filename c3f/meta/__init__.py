@@ -7,7 +7,9 @@ sub-task (:class:`SubTaskTrainer`, with resumable checkpoints) of an algorithm o
 :mod:`c3f.algorithms` under a :class:`TrainerConfig`.
 :mod:`c3f.meta.learner`'s :class:`MetaLearner` runs meta-training, the meta-update and
 meta-testing (and the sequential-transfer baseline) over a task sequence. :mod:`c3f.meta.population`'s
-:class:`PopulationTrainer` trains S seeds of one run as one batched run.
+:class:`PopulationTrainer` trains S seeds of one run as one batched run, and
+:mod:`c3f.meta.population_learner`'s :class:`PopulationMetaLearner` runs the meta-learner's phases
+(and so every protocol) for S seeds that way.
 """
 
 from c3f.meta.learner import FineTuneResult, MetaLearner, MetaResult, TransferResult
@@ -22,6 +24,7 @@ from c3f.meta.maml import (
     reptile_update,
 )
 from c3f.meta.population import PopulationTrainer
+from c3f.meta.population_learner import PopulationMetaLearner
 from c3f.meta.training import (
     RunResult,
     SubTaskTrainer,
@@ -33,6 +36,7 @@ from c3f.meta.training import (
 )
 
 __all__ = [
+    "PopulationMetaLearner",
     "PopulationTrainer",
     "FineTuneResult",
     "RunResult",

@@ -25,7 +25,11 @@ A member's results depend only on its own seed, not on the other members or on S
 sampling (one ``torch.Generator`` seeded ``derive_seed(seed, 1)``) and env seeds all come from it.
 The streams are not those of a :class:`~c3f.meta.SubTaskTrainer` run of the same seed (that one
 draws from the torch global RNG), so a member is the same *learner* as a separate run, checked
-update by update (``tests/meta/test_population.py``), not the same trajectory.
+update by update (``tests/meta/test_population.py``), not the same trajectory. "Depends only on
+its own seed" holds to float rounding: a population of another S computes the same values with
+other batch shapes (vmapped or not, stacked optimiser steps), whose last bits may differ, which
+changes an action only where the greedy choice is an exact tie -- e.g. the matrix games, where
+both agents see the same observation and max-plus meets symmetric joint maxima.
 
 Examples:
     >>> from c3f.algorithms import DCG, DCGConfig
@@ -53,9 +57,7 @@ from c3f._checks import check, is_int
 from c3f.algorithms.common import Algorithm, Components
 from c3f.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from c3f.envs.conventions import env_sizes, seed_worlds
-from c3f.envs.conventions import episode_limit as find_episode_limit
 from c3f.meta.training import (
-    POTENTIAL_KEY,
     RunResult,
     TrainerConfig,
     check_run_arguments,
@@ -63,9 +65,11 @@ from c3f.meta.training import (
     episode_collector,
     episode_seed,
     make_target_updater,
+    make_task_envs,
     replay_buffer,
     replay_item,
     run_fingerprint,
+    task_list,
 )
 from c3f.modules.population import PopulationPolicy
 from c3f.stopping import StopRequested, requested_signal, stop_requested
@@ -94,7 +98,9 @@ class PopulationTrainer:
     Args:
         task_or_env_factory: a :class:`c3f.envs.Task` or a picklable env factory following c3f's
             env conventions, called as ``factory(batch_size=[S * k])``; its env must seed its worlds
-            one by one (:func:`c3f.envs.conventions.seed_worlds`).
+            one by one (:func:`c3f.envs.conventions.seed_worlds`). Or a list of them: joint training
+            as :class:`~c3f.meta.SubTaskTrainer` does it (poll ``p`` on task ``p % len(tasks)``, one
+            replay per member, padded to the longest task's limit).
         algorithm: any value-based :class:`~c3f.algorithms.Algorithm` of :mod:`c3f.algorithms`.
         config: the :class:`~c3f.meta.TrainerConfig` of every member.
 
@@ -128,8 +134,7 @@ class PopulationTrainer:
         episode_limit: int | None = None,
         on_episode: Callable[[int, int, dict[str, float]], None] | None = None,
     ) -> None:
-        factory = getattr(task_or_env_factory, "make_env", task_or_env_factory)
-        check("task_or_env_factory", task_or_env_factory, callable(factory), "a Task or an env factory")
+        tasks, factories = task_list(task_or_env_factory)
         check("algorithm", algorithm, isinstance(algorithm, Algorithm), "a c3f.algorithms.Algorithm")
         config = TrainerConfig() if config is None else config
         check("config", config, isinstance(config, TrainerConfig), "a TrainerConfig or None")
@@ -149,14 +154,14 @@ class PopulationTrainer:
             raise ValueError(
                 f"init_params is stacked for {init_params.shape[0]} members; expected {len(seeds)} (len(seeds))"
             )
-        self.task, self._factory = task_or_env_factory, factory
+        self.tasks, self._factories = tasks, factories
         self.algorithm, self.config = algorithm, config
         self.episodes, self.seeds = int(episodes), [int(s) for s in seeds]
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_every = int(checkpoint_every)
         self.init_params, self.episode_limit, self.on_episode = init_params, episode_limit, on_episode
         self.fingerprint = run_fingerprint(
-            [task_or_env_factory], algorithm, config, tuple(self.seeds), episode_limit, init_params
+            tasks, algorithm, config, tuple(self.seeds), episode_limit, init_params
         )
 
     @property
@@ -208,31 +213,25 @@ class PopulationTrainer:
 
     def _run(self) -> list[RunResult]:
         cfg, S, k = self.config, self.members, self.config.episodes_per_poll
-        env = self._factory(batch_size=[S * k]) if S * k > 1 else self._factory()
-        if cfg.potential_shaping and POTENTIAL_KEY not in env.full_observation_spec:
-            raise ValueError(
-                f"potential_shaping={cfg.potential_shaping!r} but the env has no {POTENTIAL_KEY!r} entry; "
-                "expected an env that writes Phi(s), or potential_shaping=0"
-            )
-        limit = self.episode_limit or find_episode_limit(env, self.task)
-        if limit is None:
-            raise ValueError(
-                "episode_limit=None and the task has no max_steps/episode_limit; pass episode_limit"
-            )
-        template, inits = self._build(env)
+        envs, limits = make_task_envs(self.tasks, self._factories, S * k, cfg, self.episode_limit)
+        template, inits = self._build(envs[0])
         make_target_updater(template.loss, cfg)  # the template's own targets are unused; torchrl wants one
         self.learner = learner = _StackedLearner(template, inits, cfg)
         generators = [torch.Generator().manual_seed(derive_seed(s, _RUN_STREAM)) for s in self.seeds]
         buffers = [replay_buffer(cfg, g) for g in generators]
-        n_actions = env_sizes(env).n_actions
+        n_actions = env_sizes(envs[0]).n_actions
         policy = PopulationPolicy(template.policy, template.loss, learner.params, generators, k, n_actions)
         exploration = template.exploration
         if exploration is not None:
             eps_init, eps_end = float(exploration.eps_init), float(exploration.eps_end)
             eps_rate = (eps_init - eps_end) / exploration.annealing_num_steps
             policy.epsilon.fill_(eps_init)
-        # Before the restore: building the collector runs the policy once (drawing from the generators).
-        collector = episode_collector(template, env, limit, S * k, policy=policy)
+        # Before the restore: building a collector runs the policy once (drawing from the generators).
+        collectors = [
+            episode_collector(template, env, limit, S * k, policy=policy)
+            for env, limit in zip(envs, limits, strict=True)
+        ]
+        pad_to = max(limits)
         start, metrics = 0, [[] for _ in range(S)]
         state = (
             None if self.checkpoint_path is None else load_checkpoint(self.checkpoint_path, self._validate)
@@ -253,28 +252,33 @@ class PopulationTrainer:
             metrics = [[dict(m) for m in rows] for rows in state["episode_metrics"]]
         gamma = self.algorithm.config.gamma
         try:
-            batches = iter(collector)
+            batches = [iter(collector) for collector in collectors]
             for first in range(start, self.episodes, k):
                 tic = time.perf_counter()
+                task = (first // k) % len(collectors)  # joint training: poll p on task p % len(tasks)
+                collector = collectors[task]
                 collector.reset()  # drop what a world finished beyond its poll (see SubTaskTrainer)
                 seed_worlds(collector.env, [episode_seed(s, first) + i for s in self.seeds for i in range(k)])
-                data = next(batches)  # [S * k, T]
+                data = next(batches[task])  # [S * k, T]
                 lengths = data.get(("collector", "mask")).sum(-1).tolist()
-                if max(lengths) > limit:
-                    raise RuntimeError(f"an episode of {max(lengths)} steps exceeds episode_limit={limit}")
+                if max(lengths) > limits[task]:
+                    raise RuntimeError(
+                        f"an episode of {max(lengths)} steps exceeds episode_limit={limits[task]}"
+                    )
                 epsilon = policy.epsilon.tolist()
                 rows = [[] for _ in range(S)]
                 for w, length in enumerate(lengths):
                     s = w // k
                     episode = data[w, :length]
-                    rows[s].append(
-                        {
-                            "return": float(episode["next", "reward"].sum()),
-                            "length": float(length),
-                            "epsilon": epsilon[s],
-                        }
-                    )
-                    buffers[s].extend(replay_item(episode, template, cfg, gamma, limit).unsqueeze(0))
+                    row = {
+                        "return": float(episode["next", "reward"].sum()),
+                        "length": float(length),
+                        "epsilon": epsilon[s],
+                    }
+                    if len(collectors) > 1:
+                        row["task"] = float(task)
+                    rows[s].append(row)
+                    buffers[s].extend(replay_item(episode, template, cfg, gamma, pad_to).unsqueeze(0))
                 if exploration is not None:
                     frames = torch.tensor(lengths, dtype=torch.float64).view(S, k).sum(-1)
                     policy.epsilon.copy_((policy.epsilon - frames * eps_rate).clamp(min=eps_end))
@@ -321,7 +325,8 @@ class PopulationTrainer:
                         for i, row in enumerate(rows[s]):
                             self.on_episode(s, first + i, row)
         finally:
-            collector.shutdown()
+            for collector in collectors:
+                collector.shutdown()
         return [
             RunResult(
                 params=learner.member_params(s),

@@ -316,6 +316,53 @@ def _plain(td: TensorDictBase) -> dict:
     return td.detach().clone().to_dict()
 
 
+def task_list(task_or_env_factory: Any) -> tuple[tuple[Any, ...], tuple[Callable[..., EnvBase], ...]]:
+    """The tasks of a training run's ``task_or_env_factory`` (one, or a list for joint training)
+    and their env factories."""
+    tasks = (
+        tuple(task_or_env_factory)
+        if isinstance(task_or_env_factory, (list, tuple))
+        else (task_or_env_factory,)
+    )
+    factories = tuple(getattr(task, "make_env", task) for task in tasks)
+    check(
+        "task_or_env_factory",
+        task_or_env_factory,
+        len(tasks) > 0 and all(callable(f) for f in factories),
+        "a Task or an env factory, or a non-empty list of them",
+    )
+    return tasks, factories
+
+
+def make_task_envs(
+    tasks: Sequence[Any],
+    factories: Sequence[Callable[..., EnvBase]],
+    worlds: int,
+    config: TrainerConfig,
+    episode_limit: int | None,
+) -> tuple[list[EnvBase], list[int]]:
+    """One env of ``worlds`` worlds per task (unbatched for one) and each task's episode limit,
+    after checking that the tasks share one network shape and write what ``config`` needs."""
+    envs = [factory(batch_size=[worlds]) if worlds > 1 else factory() for factory in factories]
+    if config.potential_shaping and any(POTENTIAL_KEY not in env.full_observation_spec for env in envs):
+        raise ValueError(
+            f"potential_shaping={config.potential_shaping!r} but an env has no {POTENTIAL_KEY!r} entry; "
+            "expected an env that writes Phi(s) (e.g. the navigation env), or potential_shaping=0"
+        )
+    limits = []
+    for i, env in enumerate(envs):
+        limit = episode_limit or find_episode_limit(env, tasks[i])
+        if limit is None:
+            raise ValueError(
+                f"episode_limit=None and task {i} has no max_steps/episode_limit; pass episode_limit"
+            )
+        limits.append(limit)
+    sizes = [env_sizes(env) for env in envs]
+    if any(s != sizes[0] for s in sizes):
+        raise ValueError(f"the tasks have different (F, A, N, action mask) sizes {sizes}; expected one")
+    return envs, limits
+
+
 def episode_collector(
     parts: Components,
     env: EnvBase,
@@ -466,18 +513,7 @@ class SubTaskTrainer:
         episode_limit: int | None = None,
         on_episode: Callable[[int, dict[str, float]], None] | None = None,
     ) -> None:
-        tasks = (
-            tuple(task_or_env_factory)
-            if isinstance(task_or_env_factory, (list, tuple))
-            else (task_or_env_factory,)
-        )
-        factories = tuple(getattr(task, "make_env", task) for task in tasks)
-        check(
-            "task_or_env_factory",
-            task_or_env_factory,
-            len(tasks) > 0 and all(callable(f) for f in factories),
-            "a Task or an env factory, or a non-empty list of them",
-        )
+        tasks, factories = task_list(task_or_env_factory)
         check("on_episode", on_episode, on_episode is None or callable(on_episode), "None or a callable")
         check("algorithm", algorithm, isinstance(algorithm, Algorithm), "a c3f.algorithms.Algorithm")
         config = TrainerConfig() if config is None else config
@@ -585,23 +621,7 @@ class SubTaskTrainer:
         cfg = self.config
         torch.manual_seed(self.seed)
         k = cfg.episodes_per_poll
-        envs = [factory(batch_size=[k]) if k > 1 else factory() for factory in self._factories]
-        if cfg.potential_shaping and any(POTENTIAL_KEY not in env.full_observation_spec for env in envs):
-            raise ValueError(
-                f"potential_shaping={cfg.potential_shaping!r} but an env has no {POTENTIAL_KEY!r} entry; "
-                "expected an env that writes Phi(s) (e.g. the navigation env), or potential_shaping=0"
-            )
-        limits = []
-        for i, env in enumerate(envs):
-            limit = self.episode_limit or find_episode_limit(env, self.tasks[i])
-            if limit is None:
-                raise ValueError(
-                    f"episode_limit=None and task {i} has no max_steps/episode_limit; pass episode_limit"
-                )
-            limits.append(limit)
-        sizes = [env_sizes(env) for env in envs]
-        if any(s != sizes[0] for s in sizes):
-            raise ValueError(f"the tasks have different (F, A, N, action mask) sizes {sizes}; expected one")
+        envs, limits = make_task_envs(self.tasks, self._factories, k, cfg, self.episode_limit)
         parts = self.algorithm.build(envs[0])
         target_updater = make_target_updater(parts.loss, cfg)
         if self.init_params is not None:

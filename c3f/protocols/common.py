@@ -2,7 +2,8 @@
 
 The phases are :class:`~c3f.meta.MetaLearner`'s (train on a sub-task, meta-train, meta-update,
 fine-tune and evaluate on the meta-testing task); a protocol says which of them run, in which
-order, from which parameters, and returns a typed :class:`ProtocolResult`. Every protocol
+order, from which parameters, and returns a typed :class:`ProtocolResult`; :meth:`Protocol.run_population`
+composes the same phases of a :class:`~c3f.meta.PopulationMetaLearner`, one result per seed. Every protocol
 fine-tunes with the learner's ``fine_tune_algorithm`` and fine-tuning seed, on the same
 evaluation worlds, so their curves compare one start against another and nothing else. Adding a
 protocol is one new file and one registry entry.
@@ -12,12 +13,15 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 from tensordict import TensorDict
 
 from c3f.meta.learner import FineTuneResult, MetaLearner
 from c3f.meta.training import RunResult
+
+if TYPE_CHECKING:
+    from c3f.meta.population_learner import PopulationMetaLearner
 
 __all__ = ["Protocol", "ProtocolResult"]
 
@@ -55,6 +59,11 @@ class Protocol(abc.ABC):
     @abc.abstractmethod
     def run(self, learner: MetaLearner) -> ProtocolResult:
         """Runs the protocol (resuming what ``learner.workdir`` holds)."""
+
+    @abc.abstractmethod
+    def run_population(self, population: PopulationMetaLearner) -> list[ProtocolResult]:
+        """Runs the protocol for every seed of ``population`` at once (resuming what its
+        ``workdir`` holds); one result per seed, each what :meth:`run` composes for one seed."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"

@@ -4,6 +4,7 @@ meta-training sub-tasks at once, for their total budget, then fine-tuned on the 
 from __future__ import annotations
 
 from c3f.meta.learner import MetaLearner
+from c3f.meta.population_learner import PopulationMetaLearner
 from c3f.protocols.common import Protocol, ProtocolResult
 
 __all__ = ["MultitaskFineTune"]
@@ -18,3 +19,9 @@ class MultitaskFineTune(Protocol):
         results = learner.meta_train(joint=True)
         start = results[0].params
         return ProtocolResult(self.label, results, start, learner.fine_tune(start, "multitask_test"))
+
+    def run_population(self, population: PopulationMetaLearner) -> list[ProtocolResult]:
+        results = population.meta_train(joint=True)
+        starts = [runs[0].params for runs in results]
+        tests = population.fine_tune(starts, "multitask_test")
+        return [ProtocolResult(self.label, *member) for member in zip(results, starts, tests, strict=True)]

@@ -4,6 +4,7 @@ fine-tuning budget (what the others' prior training is worth)."""
 from __future__ import annotations
 
 from c3f.meta.learner import MetaLearner
+from c3f.meta.population_learner import PopulationMetaLearner
 from c3f.protocols.common import Protocol, ProtocolResult
 
 __all__ = ["FromScratch"]
@@ -17,3 +18,10 @@ class FromScratch(Protocol):
     def run(self, learner: MetaLearner) -> ProtocolResult:
         start = learner.initial_params(scratch=True)
         return ProtocolResult(self.label, [], start, learner.fine_tune(start, "scratch_test"))
+
+    def run_population(self, population: PopulationMetaLearner) -> list[ProtocolResult]:
+        starts = population.initial_params(scratch=True)
+        tests = population.fine_tune(starts, "scratch_test")
+        return [
+            ProtocolResult(self.label, [], start, test) for start, test in zip(starts, tests, strict=True)
+        ]

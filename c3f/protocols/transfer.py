@@ -4,6 +4,7 @@ turn, each run starting from the last one's parameters, then fine-tuned on the m
 from __future__ import annotations
 
 from c3f.meta.learner import MetaLearner
+from c3f.meta.population_learner import PopulationMetaLearner
 from c3f.protocols.common import Protocol, ProtocolResult
 
 __all__ = ["SequentialTransfer"]
@@ -18,3 +19,9 @@ class SequentialTransfer(Protocol):
         out = learner.sequential_transfer()
         start = out.train_results[-1].params
         return ProtocolResult(self.label, out.train_results, start, out.test)
+
+    def run_population(self, population: PopulationMetaLearner) -> list[ProtocolResult]:
+        return [
+            ProtocolResult(self.label, out.train_results, out.train_results[-1].params, out.test)
+            for out in population.sequential_transfer()
+        ]
