@@ -38,7 +38,8 @@ Outputs, under ``--outdir``:
   sub-task of the first seed's policy after the first reported meta-test episode (the 50th with
   ``--paper``), on the same world.
 * ``runs/<config hash>/seq<k>/<algorithm>/seed<s>/``: the MetaLearner's CSV logs (and wandb files with
-  ``--wandb``) and checkpoints. A rerun with the same settings resumes (finished runs are loaded, not
+  ``--wandb``) and checkpoints (``population<s>-<t>-.../`` for a population of seeds: the
+  population's checkpoints, each member's CSV logs in ``seed<s>/``). A rerun with the same settings resumes (finished runs are loaded, not
   retrained; a killed run continues from its last checkpoint); changed settings get a fresh folder,
   while adding methods, sequences or seeds reuses what is there.
 
@@ -47,7 +48,8 @@ episodes per sub-task, 30 meta-test episodes, hidden 16, episodes cut to 20 step
 schedule): about a minute on 2 CPU cores, a smoke test of the whole protocol, not a result.
 ``--paper`` switches to the paper scale: 200 meta-training episodes per sub-task, 150 meta-test
 episodes, GRU hidden size 64, the tasks' own 100-step episodes, 30 seeds (0..29) -- CPU hours per
-method and sequence; ``--jobs 2`` runs two grid jobs -- one per (sequence, algorithm, seed) -- at a time,
+method and sequence; ``--jobs 2`` runs two grid jobs -- one per (sequence, algorithm, seed), or per
+(sequence, algorithm, population of seeds) with ``--population S`` -- at a time,
 ``--backend ray`` runs them as Ray tasks (on a local Ray of ``--jobs`` CPUs, or on the cluster at
 ``--address``; a task whose worker dies is retried and resumes from its checkpoints). Flags given besides
 ``--paper`` override its values; ``--methods all`` runs every method of :data:`METHODS`,
@@ -97,7 +99,7 @@ from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
 from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
-from c3f.meta import MetaLearner, MetaRates, TrainerConfig  # noqa: E402
+from c3f.meta import MetaLearner, MetaRates, PopulationMetaLearner, TrainerConfig  # noqa: E402
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
 from c3f.protocols import Protocol, ProtocolResult, make_protocol  # noqa: E402
 from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested  # noqa: E402
@@ -183,7 +185,11 @@ class Config:
     checkpoint_every: int = 10  # episodes between the checkpoints of every training run
     outdir: str = "runs/c3f_navigation"
     threads: int = 1  # torch intra-op threads per process; tiny networks run fastest on one
-    jobs: int = 1  # grid jobs (sequence, algorithm, seed) run in this many processes at once
+    jobs: int = 1  # grid jobs (sequence, algorithm, seeds) run in this many processes at once
+    # Seeds per grid job: more than 1 trains that many seeds as one population (one batched run
+    # per phase, c3f.meta.PopulationMetaLearner); 1: one MetaLearner per seed. A seed's results
+    # depend on which of the two trains it (their random streams differ), not on its population.
+    population: int = 1
     backend: str = "local"  # "local": processes on this machine; "ray": Ray tasks (pip install 'c3f[ray]')
     address: str = (
         ""  # --backend ray: the cluster to join ("host:port", "auto"); empty: a local Ray of --jobs CPUs
@@ -237,6 +243,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
         )
     for name in (
         "jobs",
+        "population",
         "workers",
         "threads",
         "checkpoint_every",
@@ -273,6 +280,12 @@ def parse_config(argv: list[str] | None = None) -> Config:
                 f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
                 f"--episodes-per-poll {cfg.episodes_per_poll}"
             )
+    if cfg.population > 1 and (cfg.workers > 1 or cfg.wandb):
+        flag = "--workers" if cfg.workers > 1 else "--wandb"
+        parser.error(
+            f"{flag} is for one MetaLearner per seed; expected --population 1 with it (a population "
+            "trains its members together in one process and logs CSV per member)"
+        )
     if cfg.backend not in BACKENDS:
         parser.error(f"--backend {cfg.backend!r}; expected one of {list(BACKENDS)}")
     if cfg.address and cfg.backend != "ray":
@@ -369,17 +382,16 @@ def run_dir(cfg: Config) -> Path:
             "workers",
             "wandb",
             "checkpoint_every",
+            "population",  # in the run folders' names instead (seed<s> / population<s>-<t>-...)
         )
     }
     digest = hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
     return Path(cfg.outdir) / "runs" / digest
 
 
-def make_learner(cfg: Config, sequence: int, seed: int, algorithm: str) -> MetaLearner:
-    """The meta-learner of one sequence, algorithm and seed, shared by every method of the algorithm."""
-    return MetaLearner(
-        make_sequence(cfg, sequence),
-        make_method_algorithm(cfg, algorithm),
+def _learner_settings(cfg: Config, sequence: int, algorithm: str) -> dict:
+    """What every meta-learner of a sequence and algorithm shares, one seed or a population."""
+    return dict(
         trainer=make_trainer_config(cfg, sequence),
         # beta_payoff names DCG's payoff group; the other algorithms have none and take beta throughout
         rates=MetaRates(alpha=cfg.alpha, beta=cfg.beta_utility, groups={"payoff": cfg.beta_payoff}),
@@ -390,11 +402,33 @@ def make_learner(cfg: Config, sequence: int, seed: int, algorithm: str) -> MetaL
         eval_every=cfg.eval_every,
         eval_episodes=cfg.eval_episodes,
         fine_tune_algorithm=make_method_algorithm(cfg, algorithm, fine_tune=True),
+        checkpoint_every=cfg.checkpoint_every,
+    )
+
+
+def make_learner(cfg: Config, sequence: int, seed: int, algorithm: str) -> MetaLearner:
+    """The meta-learner of one sequence, algorithm and seed, shared by every method of the algorithm."""
+    return MetaLearner(
+        make_sequence(cfg, sequence),
+        make_method_algorithm(cfg, algorithm),
         seed=seed,
         workdir=run_dir(cfg) / f"seq{sequence}" / algorithm / f"seed{seed}",
-        checkpoint_every=cfg.checkpoint_every,
         workers=cfg.workers,
         wandb=cfg.wandb,
+        **_learner_settings(cfg, sequence, algorithm),
+    )
+
+
+def make_population(
+    cfg: Config, sequence: int, seeds: tuple[int, ...], algorithm: str
+) -> PopulationMetaLearner:
+    """The meta-learner of one sequence and algorithm for a population of seeds."""
+    return PopulationMetaLearner(
+        make_sequence(cfg, sequence),
+        make_method_algorithm(cfg, algorithm),
+        seeds=list(seeds),
+        workdir=run_dir(cfg) / f"seq{sequence}" / algorithm / f"population{'-'.join(map(str, seeds))}",
+        **_learner_settings(cfg, sequence, algorithm),
     )
 
 
@@ -412,49 +446,61 @@ def _summary(result: ProtocolResult, init_return: float) -> dict:
     }
 
 
-def grid(cfg: Config) -> list[tuple[int, str, int]]:
-    """The recipe's jobs: one per (sequence, algorithm, seed). The methods of one algorithm share its
-    runs (one MetaLearner), so they are one job."""
+def grid(cfg: Config) -> list[tuple[int, str, tuple[int, ...]]]:
+    """The recipe's jobs: one per (sequence, algorithm, population of ``--population`` seeds). The
+    methods of one algorithm share its runs (one meta-learner), so they are one job."""
     algorithms = dict.fromkeys(METHODS[m].algorithm for m in method_list(cfg))
-    return [(k, a, s) for k in sequence_list(cfg) for s in seed_list(cfg) for a in algorithms]
+    seeds = seed_list(cfg)
+    populations = [tuple(seeds[i : i + cfg.population]) for i in range(0, len(seeds), cfg.population)]
+    return [(k, a, p) for k in sequence_list(cfg) for p in populations for a in algorithms]
 
 
-def run_job_in_worker(cfg: Config, sequence: int, algorithm: str, seed: int) -> dict:
+def run_job_in_worker(cfg: Config, sequence: int, algorithm: str, seeds: tuple[int, ...]) -> list[dict]:
     """:func:`run_job` in a worker process, which handles the stop signals on its own."""
     quiet_third_party_logs()
     with stop_on_signals(forward_to_children=False):
-        return run_job(cfg, sequence, algorithm, seed)
+        return run_job(cfg, sequence, algorithm, seeds)
 
 
-def run_job(cfg: Config, sequence: int, algorithm: str, seed: int) -> dict:
-    """Every method of ``cfg`` that trains ``algorithm``, for one sequence and seed: ``{"sequence",
-    "seed", "algorithm", "references": {"stop", "scripted"}, "methods": {label: {"act", "returns",
-    "eval_at", "eval_returns", "eval_params", "init_return"}}}``. The references are the mean
-    returns of the stop and scripted policies on the greedy evaluation's worlds (they depend on
-    the seed only). Resumes from the job's checkpoints under :func:`run_dir`."""
+def run_job(cfg: Config, sequence: int, algorithm: str, seeds: tuple[int, ...]) -> list[dict]:
+    """Every method of ``cfg`` that trains ``algorithm``, for one sequence and population of seeds
+    (a population of one: a MetaLearner): per seed, ``{"sequence", "seed", "algorithm",
+    "references": {"stop", "scripted"}, "methods": {label: {"act", "returns", "eval_at",
+    "eval_returns", "eval_params", "init_return"}}}``. The references are the mean returns of the
+    stop and scripted policies on the greedy evaluation's worlds (they depend on the seed only).
+    Resumes from the job's checkpoints under :func:`run_dir`."""
     torch.set_num_threads(cfg.threads)
-    learner = make_learner(cfg, sequence, seed, algorithm)
-    init_return = float(np.mean(learner.evaluate(learner.initial_params())))
-    methods = {
-        label: _summary(METHODS[label].make_protocol().run(learner), init_return)
-        for label in method_list(cfg)
-        if METHODS[label].algorithm == algorithm
-    }
-    refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
-    references = {name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")}
-    return {
-        "sequence": sequence,
-        "seed": seed,
-        "algorithm": algorithm,
-        "methods": methods,
-        "references": references,
-    }
+    labels = [label for label in method_list(cfg) if METHODS[label].algorithm == algorithm]
+    if len(seeds) == 1:
+        learner = make_learner(cfg, sequence, seeds[0], algorithm)
+        members = [learner]
+        runs = {label: [METHODS[label].make_protocol().run(learner)] for label in labels}
+    else:
+        population = make_population(cfg, sequence, seeds, algorithm)
+        members = population.members
+        runs = {label: METHODS[label].make_protocol().run_population(population) for label in labels}
+    out = []
+    for s, member in enumerate(members):
+        init_return = float(np.mean(member.evaluate(member.initial_params())))
+        refs = [reference_returns(member.test_task, episodes=1, seed=e) for e in member.eval_seeds]
+        out.append(
+            {
+                "sequence": sequence,
+                "seed": member.seed,
+                "algorithm": algorithm,
+                "methods": {label: _summary(runs[label][s], init_return) for label in labels},
+                "references": {
+                    name: float(np.mean([r[name] for r in refs])) for name in ("stop", "scripted")
+                },
+            }
+        )
+    return out
 
 
-def merge_jobs(jobs: list[dict]) -> list[dict]:
+def merge_jobs(jobs: list[list[dict]]) -> list[dict]:
     """One result per (sequence, seed), its methods from every algorithm's job, in the grid's order."""
     merged: dict[tuple[int, int], dict] = {}
-    for job in jobs:
+    for job in (member for population in jobs for member in population):
         out = merged.setdefault(
             (job["sequence"], job["seed"]),
             {
@@ -468,7 +514,7 @@ def merge_jobs(jobs: list[dict]) -> list[dict]:
     return list(merged.values())
 
 
-def run_jobs_locally(cfg: Config, jobs: list[tuple[int, str, int]]) -> list[dict]:
+def run_jobs_locally(cfg: Config, jobs: list[tuple[int, str, tuple[int, ...]]]) -> list[list[dict]]:
     if cfg.jobs == 1:
         return [run_job(cfg, *job) for job in jobs]
     context = multiprocessing.get_context("spawn")
@@ -495,7 +541,7 @@ def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
         ) from None
 
 
-def run_jobs_on_ray(cfg: Config, jobs: list[tuple[int, str, int]]) -> list[dict]:
+def run_jobs_on_ray(cfg: Config, jobs: list[tuple[int, str, tuple[int, ...]]]) -> list[list[dict]]:
     """Every job as a Ray task (one CPU each). A task whose worker dies is retried by Ray and resumes
     from the job's checkpoints; a stop signal cancels the tasks, which leave their last checkpoint."""
     try:

@@ -125,8 +125,9 @@ def _table_but_act(path: Path) -> list[list[str]]:
 
 def test_the_ray_backend_gives_the_local_table(tmp_path):
     pytest.importorskip("ray")
-    # Two algorithms over two seeds: four grid jobs on a local Ray of 2 CPUs.
-    args = [*TINY, "--seeds", "0,1", "--methods", "C3F,QMIX-transfer"]
+    # Two algorithms over a population of seeds 0 and 1 and seed 2 alone: four grid jobs on a
+    # local Ray of 2 CPUs.
+    args = [*TINY, "--seeds", "0,1,2", "--population", "2", "--methods", "C3F,QMIX-transfer"]
     local = _run(*args, "--outdir", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr[-3000:]
     ray = _run(*args, "--backend", "ray", "--jobs", "2", "--outdir", str(tmp_path / "ray"))
@@ -143,6 +144,33 @@ def test_a_ray_address_that_does_not_answer_is_refused_before_anything_runs(tmp_
     assert result.returncode != 0
     assert "--address '127.0.0.1:9': no Ray cluster answers there" in result.stderr
     assert not (tmp_path / "runs").exists() and not (tmp_path / "table.csv").exists()
+
+
+def test_a_population_job_trains_its_seeds_together(tmp_path):
+    recipe = _recipe()
+    args = [*TINY, "--seeds", "3,5,7", "--population", "2", "--methods", "C3F,DCG-scratch,DCG-multitask"]
+    cfg = recipe.parse_config([*args, "--outdir", str(tmp_path)])
+    assert recipe.grid(cfg) == [(1, "dcg", (3, 5)), (1, "dcg", (7,))]
+    result = _run(*args, "--outdir", str(tmp_path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "2 job(s)" in result.stdout
+    (run,) = (tmp_path / "runs").iterdir()
+    assert sorted(p.name for p in (run / "seq1" / "dcg").iterdir()) == ["population3-5", "seed7"]
+    population = run / "seq1" / "dcg" / "population3-5"
+    assert {"meta_train_0", "meta_train_joint", "meta_test", "scratch_test", "multitask_test"} <= {
+        p.stem for p in (population / "checkpoints").glob("*.pt")
+    }
+    assert (population / "seed5" / "logs").is_dir()
+    with open(tmp_path / "table.csv", newline="") as f:
+        rows = list(csv.reader(f))[1:]
+    assert [r[1] for r in rows] == ["C3F", "DCG-scratch", "DCG-multitask"]
+    # a member's results are those of the population's member of that seed
+    members = recipe.run_job(cfg, 1, "dcg", (3, 5))  # loads the finished runs
+    again = recipe.make_population(cfg, 1, (3, 5), "dcg")
+    tests = recipe.METHODS["C3F"].make_protocol().run_population(again)
+    assert [m["seed"] for m in members] == [3, 5]
+    for member, test in zip(members, tests, strict=True):
+        assert member["methods"]["C3F"]["eval_returns"] == test.test.eval_returns
 
 
 def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path):
@@ -186,6 +214,8 @@ def _recipe():
     "argv, message",
     [
         (["--jobs", "0"], "--jobs 0; expected an int >= 1"),
+        (["--population", "0"], "--population 0; expected an int >= 1"),
+        (["--population", "2", "--workers", "2"], "--workers is for one MetaLearner per seed"),
         (["--backend", "dask"], "--backend 'dask'; expected one of ['local', 'ray']"),
         (["--address", "10.0.0.5:6379"], "--address '10.0.0.5:6379' is for --backend ray"),
         (["--seeds", "a,b"], "--seeds 'a,b'; expected comma-separated ints"),
