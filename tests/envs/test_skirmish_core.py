@@ -18,8 +18,10 @@ STOP, NOOP, ATTACK_0 = 1, 0, 6
 
 
 def duel_core(allies, enemies, ally_pos, enemy_pos, **kwargs) -> SkirmishCore:
-    """A core of one battle with fixed spawns; the enemies attack-move to their own first spawn."""
+    """A core of one battle with fixed spawns on an open map (no terrain); the enemies attack-move
+    to their own first spawn."""
     kwargs.setdefault("attack_point", enemy_pos[0])
+    kwargs.setdefault("walkable", None)
     scenario = SkirmishScenario(
         allies=allies,
         enemies=enemies,
@@ -246,7 +248,7 @@ def test_masks_obs_adjacency_against_independent_oracle():
                 assert not mask[k, i, 0] and mask[k, i, 1]
                 for j, (dx, dy) in enumerate([(0, 1), (0, -1), (1, 0), (-1, 0)]):
                     x, y = pos[k, i, 0] + dx, pos[k, i, 1] + dy
-                    assert mask[k, i, 2 + j] == (0 <= x < w and 0 <= y < w)
+                    assert mask[k, i, 2 + j] == (0 <= x < w and 8 <= y < 24)  # SIMPLE terrain
                 for e in range(m):
                     d = np.hypot(*(pos[k, n + e] - pos[k, i]))
                     assert mask[k, i, 6 + e] == (hp[k, n + e] > 0 and d <= 6), (k, i, e, d)
@@ -466,7 +468,20 @@ def test_dead_agents_may_only_noop_and_non_strict_mode_falls_back():
         ({"ally_spawn": (40, 16)}, r"ally_spawn=\(40, 16\) lies outside the map"),
         ({"spawn_noise": -1}, "spawn_noise=-1; expected a finite float >= 0"),
         ({"ally_positions": ((1, 1),)}, "ally_positions=.*expected 2 .* points"),
-        ({"enemy_positions": ((1, 1), (50, 1))}, r"enemy_positions\[1\]=\(50, 1\) lies outside the map"),
+        ({"enemy_positions": ((1, 10), (50, 10))}, r"enemy_positions\[1\]=\(50, 10\) lies outside the map"),
+        (
+            {"enemy_positions": ((1, 10), (5, 7))},
+            r"enemy_positions\[1\]=\(5, 7\) is not walkable; expected .* 8 <= y <= 24",
+        ),
+        ({"attack_point": (9, 30)}, r"attack_point=\(9, 30\) is not walkable"),
+        (
+            {"walkable": ((0, 32), (24, 8))},
+            r"walkable=.*expected 0 <= x_min < x_max <= 32.0 and 0 <= y_min < y_max",
+        ),
+        (
+            {"walkable": (0, 32)},
+            r"walkable=\(0, 32\); expected None or \(\(x_min, x_max\), \(y_min, y_max\)\)",
+        ),
         ({"reward_scale_rate": 0}, "reward_scale_rate=0; expected a finite float > 0"),
     ],
 )

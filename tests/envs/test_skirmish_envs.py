@@ -314,7 +314,7 @@ def test_render_draws_units_bars_attacks_and_the_dead():
         SkirmishScenario(
             allies=("stalker", "zealot"),
             enemies=("stalker",),
-            ally_positions=((10, 16), (5, 5)),
+            ally_positions=((10, 16), (5, 10)),
             enemy_positions=((15, 16),),
             attack_point=(15, 16),
             spawn_noise=0.0,

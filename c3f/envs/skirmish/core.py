@@ -24,21 +24,31 @@ next order: SMAC's allied units are passive). Within a tick, in order:
 2. *Shields* regenerate 2/s once a unit has taken no damage for 10 s (exactly, per tick overlap);
    units with no hit points left die.
 3. *Targets.* An ally's attack order lapses if its target died. An enemy (the built-in AI,
-   smaclite's model of SC2's attack-move) keeps its target while the target is alive and within
-   its leash (``max(attack range, SCAN_RANGE)`` + both radii) or is the ally that last damaged it
-   and is in sight; otherwise it acquires the nearest live ally within ``SCAN_RANGE`` + that ally's
-   radius, or its last attacker if in sight; with no target it walks toward the scenario's attack
-   point (stopping 2 units short, so an idle group gathers around it).
+   smaclite's attack-move) keeps its target while the target is alive and either within attack
+   reach (weapon range + both radii) or ordered to attack this enemy; otherwise it acquires the
+   nearest live ally whose centre is within ``SCAN_RANGE`` + that ally's radius, else an ally
+   ordered to attack it, wherever that ally is (the lowest slot first); with no target it walks
+   toward the scenario's attack point (stopping 2 units short, so an idle group gathers around it).
 4. *Movement.* Units out of reach walk toward their target (stopping just inside reach), allies
    with a move order toward its point (2 units from where they stood), at most ``speed * dt``.
    Then overlapping live units are pushed apart along the line of centres (Jacobi passes: one per
    tick at 4 or more ticks per step, else two); a unit attacking in reach holds its ground (as
    in SC2) and yields only 5% of an overlap to a unit that is not, and everything is clamped to
-   the map. Distances for the next tick's attacks and targets are those before this push.
+   the walkable area (smaclite's SIMPLE terrain: ``8 <= y < 24``). Distances for the next tick's attacks and targets are those before this push.
+
+**Spawn.** Each team in smaclite's grid (``ceil(sqrt(n))`` units per row, touching), the enemy
+grid mirrored, then every unit jittered (``scenario.spawn_noise``) and the formations settled so
+that nobody overlaps.
 
 **Randomness.** The only random quantity is the spawn jitter, drawn at reset from battle ``b``'s
 private ``torch.Generator`` seeded with ``seed + b``: a batch of ``B`` battles seeded with ``s``
-reproduces ``B`` single battles seeded with ``s, s + 1, ...``.
+reproduces ``B`` single battles seeded with ``s, s + 1, ...``. (smaclite's randomness is the
+order in which units act within a tick, which decides who strikes first; here hits within a tick
+are simultaneous, so that order does not exist.)
+
+**Outcome.** As SMAC's ``update_units``: a step that ends with allies alive and no enemy is a win,
+one with enemies alive and no ally a defeat, and one that ends with both teams dead a draw
+(smaclite counts that last case as a win).
 
 Examples:
     >>> import torch
@@ -74,14 +84,18 @@ from c3f.envs.skirmish.units import (
     UNIT_TYPES,
 )
 
-__all__ = ["N_ACTIONS_NO_ATTACK", "SkirmishCore", "resolve_attacks"]
+__all__ = ["N_ACTIONS_NO_ATTACK", "SkirmishCore", "resolve_attacks", "spawn_grid"]
 
 #: Actions 0..5: no-op, stop, move north, south, east, west; action 6 + i attacks enemy slot i.
 N_ACTIONS_NO_ATTACK = 6
 #: (dx, dy) of the moves north, south, east, west (actions 2..5).
 _MOVE_DIRS = ((0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0))
-#: Spacing of the units of a spawn formation (a column through the spawn point), map units.
-_FORMATION_SPACING = 1.5
+#: The gap between neighbouring units of a spawn grid (smaclite's ``GROUP_BUFFER``), map units.
+_GRID_GAP = 0.05
+#: An attack-moving enemy ranks an ally that ordered an attack on it but is out of its scan range
+#: after every ally in that range: smaclite gives it distance 2e9; any rank above every distance on
+#: the map does, and this one leaves float32 room for the tie-break by slot (+ 0, 1, 2, ...).
+_ORDERED_RANK = 1e4
 #: A chasing unit stops this far inside its reach, so float noise cannot leave it just outside.
 _REACH_SLACK = 1e-3
 #: Attack-moving enemies without a target stop this close to the attack point, so that an idle
@@ -159,6 +173,42 @@ def resolve_attacks(
     return hp, shield, by
 
 
+def spawn_grid(
+    types: Sequence[str], centre: tuple[float, float], mirrored: bool = False
+) -> list[tuple[float, float]]:
+    """Spawn points of a team as smaclite places a group: ``q = ceil(sqrt(n))`` units per row in
+    the given order, neighbours touching with a 0.05 gap, rows likewise, the ``q x q`` grid
+    centred on ``centre`` and filled from its bottom-left corner (``mirrored``: point-reflected
+    through ``centre``, filled from the top-right, as the enemy group).
+
+    Examples (two zealots, radius 0.5: a 2 x 2 grid of one filled row, as smaclite computes it:
+    the grid is 2 wide and 2 * 0.5 + 0.05 high, the row sits in its lower half):
+        >>> [(round(x, 3), round(y, 3)) for x, y in spawn_grid(["zealot"] * 2, (10.0, 10.0))]
+        [(9.5, 9.975), (10.55, 9.975)]
+        >>> [(round(x, 3), round(y, 3)) for x, y in spawn_grid(["zealot"] * 2, (10.0, 10.0), mirrored=True)]
+        [(10.5, 10.025), (9.45, 10.025)]
+    """
+    side = math.ceil(math.sqrt(len(types)))
+    rows = [[UNIT_TYPES[t].radius for t in types[i : i + side]] for i in range(0, len(types), side)]
+    row_radii = [max(row) for row in rows] + [0.0] * (side - len(rows))  # the grid has side rows
+    height = 2 * sum(row_radii) + (side - 1) * _GRID_GAP
+    width = max(2 * sum(row) for row in rows)
+    sign = -1.0 if mirrored else 1.0
+    y = centre[1] - sign * height / 2
+    points, below = [], 0.0
+    for i, row in enumerate(rows):
+        y += sign * (below + row_radii[i])
+        below = row_radii[i]
+        x, left = centre[0] - sign * width / 2, 0.0
+        for radius in row:
+            x += sign * (left + radius)
+            left = radius
+            points.append((x, y))
+            x += sign * _GRID_GAP
+        y += sign * _GRID_GAP
+    return points
+
+
 def _int_at_least(value, arg: str, minimum: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{arg}={value!r}; expected an int >= {minimum}")
@@ -181,7 +231,7 @@ class SkirmishCore:
     ``M x [hp, x, y, shield, type one-hot]``, then ``N x`` last-action one-hot; dead units are zeros.
 
     Action mask: a dead (or absent) ally may only no-op (0); a live ally may stop (1) always, move
-    (2-5) if the point 1 unit ahead is inside the map, and attack enemy ``i`` (6 + i) if it is
+    (2-5) if the point 1 unit ahead is walkable, and attack enemy ``i`` (6 + i) if it is
     alive and at most 6 away (centre to centre).
 
     Args:
@@ -284,7 +334,6 @@ class SkirmishCore:
         self._step_len = self._speed * self.dt  # the farthest a unit walks in one tick
         self._arrival = torch.where(torch.arange(u, device=dev) >= n, _ARRIVAL_RADIUS, 0.0)
         self._reach = const([st.attack_range + st.radius for st in stats])  # + target radius at use
-        self._leash = const([max(st.attack_range, SCAN_RANGE) + st.radius for st in stats])
         self._cd_state = const([GAME_LOOPS_PER_SECOND / st.cooldown_norm for st in stats])
         onehot = torch.zeros(u, self.n_types, device=dev)
         for i, t in enumerate(slots):
@@ -292,7 +341,8 @@ class SkirmishCore:
                 onehot[i, names.index(t)] = 1.0
         self._onehot = onehot
         self._is_enemy = torch.arange(u, device=dev) >= n
-        self._ally_ids = torch.arange(n, device=dev)
+        self._enemy_slots = torch.arange(n, u, device=dev)
+        self._ordered_rank = _ORDERED_RANK + torch.arange(n, device=dev, dtype=torch.float32)
         self._scan_a = SCAN_RANGE + self._radius[:n]  # acquisition distance of each ally as a target
         self._rsum = self._radius[:, None] + self._radius[None, :]
         self._offdiag = ~torch.eye(u, dtype=torch.bool, device=dev)
@@ -307,8 +357,10 @@ class SkirmishCore:
         w, h = s.map_size
         self._size = const([w, h])
         self._centre = self._size / 2
-        self._lo = self._radius[:, None].expand(u, 2).clone()
-        self._hi = self._size[None, :] - self._radius[:, None]
+        (x0, x1), (y0, y1) = s.walkable
+        self._walk_lo, self._walk_hi = const([x0, y0]), const([x1, y1])
+        self._lo = self._walk_lo + self._radius[:, None]
+        self._hi = self._walk_hi - self._radius[:, None]
         dirs = torch.zeros(self.n_actions, 2, device=dev)
         dirs[2:6] = const(_MOVE_DIRS)
         self._action_dirs = dirs * MOVE_AMOUNT
@@ -325,13 +377,13 @@ class SkirmishCore:
     def _formation(self) -> torch.Tensor:
         """Spawn points ``[U, 2]`` before jitter (absent slots sit at the spawn, unused)."""
         s, n = self.scenario, self.n_allies
-
-        def column(count: int, centre: tuple[float, float]) -> list[tuple[float, float]]:
-            return [(centre[0], centre[1] + (i - (count - 1) / 2) * _FORMATION_SPACING) for i in range(count)]
-
-        allies = list(s.ally_positions) if s.ally_positions is not None else column(s.n_allies, s.ally_spawn)
+        allies = (
+            list(s.ally_positions) if s.ally_positions is not None else spawn_grid(s.allies, s.ally_spawn)
+        )
         enemies = (
-            list(s.enemy_positions) if s.enemy_positions is not None else column(s.n_enemies, s.enemy_spawn)
+            list(s.enemy_positions)
+            if s.enemy_positions is not None
+            else spawn_grid(s.enemies, s.enemy_spawn, mirrored=True)
         )
         allies += [s.ally_spawn] * (n - s.n_allies)
         enemies += [s.enemy_spawn] * (self.n_enemies - s.n_enemies)
@@ -598,26 +650,27 @@ class SkirmishCore:
         self.shield = torch.minimum(shield + regen, self._sh_max) * alive
         act = alive & active_u
 
-        # --- 3. targets, right after the deaths of this tick. Enemies (the built-in AI): keep,
-        # else acquire, else attack-move; allies: the attack order lapses when its target dies.
+        # --- 3. targets, right after the deaths of this tick. Allies: the attack order lapses when
+        # its target dies. Enemies (the built-in AI): keep, else acquire, else attack-move.
         alive_a = alive[:, :n]
+        tgt_a = target[:, :n]
+        tgt_a = torch.where(alive.gather(-1, tgt_a.clamp(min=0)) & (tgt_a >= 0), tgt_a, -1)
+        # ordered[b, e, a]: live ally a's attack order names enemy e
+        ordered = (tgt_a.unsqueeze(1) == self._enemy_slots.unsqueeze(-1)) & alive_a.unsqueeze(1)
         tgt_e = target[:, n:]
         ti = tgt_e.clamp(min=0)
         d_ea = dist[:, n:, :n]  # [B, M, N]
         d_cur = d_ea.gather(-1, ti.unsqueeze(-1)).squeeze(-1)
-        attacker = self.last_attacker[:, n:]
+        in_reach = d_cur <= self._reach[n:] + self._radius[ti]
         keep = (
             (tgt_e >= 0)
             & alive_a.gather(-1, ti)
-            & ((d_cur <= self._leash[n:] + self._radius[ti]) | ((ti == attacker) & (d_cur < SIGHT_RANGE)))
+            & (in_reach | ordered.gather(-1, ti.unsqueeze(-1)).squeeze(-1))
         )
-        candidate = alive_a.unsqueeze(1) & (
-            (d_ea < self._scan_a) | ((attacker.unsqueeze(-1) == self._ally_ids) & (d_ea < SIGHT_RANGE))
-        )
-        best_d, best = d_ea.masked_fill(~candidate, math.inf).min(-1)
-        tgt_e = torch.where(keep, tgt_e, torch.where(best_d < math.inf, best, -1))
-        tgt_a = target[:, :n]
-        tgt_a = torch.where(alive.gather(-1, tgt_a.clamp(min=0)) & (tgt_a >= 0), tgt_a, -1)
+        in_scan = alive_a.unsqueeze(1) & (d_ea < self._scan_a)
+        rank = torch.where(in_scan, d_ea, torch.where(ordered, self._ordered_rank, math.inf))
+        best_rank, best = rank.min(-1)
+        tgt_e = torch.where(keep, tgt_e, torch.where(best_rank < math.inf, best, -1))
         target = torch.where(act, torch.cat([tgt_a, tgt_e], -1), -1)
         self.target = target
 
@@ -689,7 +742,7 @@ class SkirmishCore:
         al1, alf = al.unsqueeze(-1), al.unsqueeze(-1).float()
         hpf, shf = hp * self._inv_hp_max, self.shield * self._inv_sh_max
         probe = pos[:, :n].unsqueeze(2) + self._probe_dirs  # [B, N, 4, 2]
-        can_move = ((probe >= 0) & (probe < self._size)).all(-1) & al1
+        can_move = ((probe >= self._walk_lo) & (probe < self._walk_hi)).all(-1) & al1
         d_e = dist[:, :n, n:]  # [B, N, M]
         seen_e = al1 & alive[:, None, n:] & (d_e < SIGHT_RANGE)
         attackable = seen_e & (d_e <= SHOOT_RANGE)

@@ -22,6 +22,7 @@ from c3f.envs.skirmish.core import SkirmishCore
 __all__ = ["render_battle"]
 
 _BACKGROUND = (34, 48, 38)
+_UNWALKABLE = (18, 20, 22)
 _TEAM = ((214, 60, 52), (52, 104, 214))  # allies, enemies
 _CORE = ((250, 190, 180), (180, 205, 250))  # the light core that marks zealots
 _DEAD = (120, 120, 120)
@@ -89,6 +90,10 @@ def render_battle(core: SkirmishCore, index: int = 0, *, pixels_per_unit: int = 
         ys = np.clip((y0 + t * (y1 - y0)).astype(int), 0, height - 1)
         img[ys, xs] = colour
 
+    (x0, x1), (y0, y1) = core.scenario.walkable
+    walkable = np.zeros((height, width), dtype=bool)
+    walkable[round((h - y1) * ppu) : round((h - y0) * ppu), round(x0 * ppu) : round(x1 * ppu)] = True
+    img[~walkable] = _UNWALKABLE
     for i in np.flatnonzero((fired_at >= 0) & present)[::-1]:  # enemies first: allies' lines on top
         line(pos[i], pos[fired_at[i]], _ATTACK[int(i >= n)])
     for i in np.flatnonzero(present):

@@ -39,7 +39,12 @@ def _team(value: Any, arg: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _point(value: Any, arg: str, size: tuple[float, float]) -> tuple[float, float]:
+def _point(
+    value: Any,
+    arg: str,
+    size: tuple[float, float],
+    walkable: tuple[tuple[float, float], tuple[float, float]],
+) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in value)
     except (TypeError, ValueError):
@@ -48,23 +53,52 @@ def _point(value: Any, arg: str, size: tuple[float, float]) -> tuple[float, floa
         raise ValueError(
             f"{arg}={value!r} lies outside the map; expected 0 <= x <= {size[0]} and 0 <= y <= {size[1]}"
         )
+    (x0, x1), (y0, y1) = walkable
+    if not (x0 <= x <= x1 and y0 <= y <= y1):
+        raise ValueError(
+            f"{arg}={value!r} is not walkable; expected {x0:g} <= x <= {x1:g} and {y0:g} <= y <= {y1:g} "
+            "(walkable)"
+        )
     return (x, y)
+
+
+def _rectangle(value: Any, size: tuple[float, float]) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The walkable rectangle ``((x_min, x_max), (y_min, y_max))`` inside the map (None: all of it)."""
+    if value is None:
+        return ((0.0, size[0]), (0.0, size[1]))
+    try:
+        (x0, x1), (y0, y1) = ((float(a), float(b)) for a, b in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"walkable={value!r}; expected None or ((x_min, x_max), (y_min, y_max))") from None
+    if not (0.0 <= x0 < x1 <= size[0] and 0.0 <= y0 < y1 <= size[1]):
+        raise ValueError(
+            f"walkable={value!r}; expected 0 <= x_min < x_max <= {size[0]} and 0 <= y_min < y_max <= {size[1]}"
+        )
+    return ((x0, x1), (y0, y1))
 
 
 @dataclass(frozen=True)
 class SkirmishScenario:
     """One battle setting: the two teams, the map, the episode limit and the reward constants.
 
-    The map is an open rectangle (SMAC's 2s3z-style arena, no terrain); allies spawn around
-    ``ally_spawn``, enemies around ``enemy_spawn`` and attack-move to ``attack_point``.
+    The map is SMAC's 2s3z arena as smaclite lays it out: 32 x 32 with its SIMPLE terrain, a
+    walkable band ``8 <= y < 24`` across the whole width (``walkable``); allies spawn in a grid
+    around ``ally_spawn``, enemies in the mirrored grid around ``enemy_spawn``, and the enemies
+    attack-move to ``attack_point``.
 
     Args:
         allies: the unit type of every allied slot, e.g. ``("stalker", "stalker", "zealot", ...)``.
         enemies: the unit type of every enemy slot.
         episode_limit: steps after which the episode is truncated (SMAC: 120 for 2s3z).
         map_size: ``(width, height)`` of the arena in map units.
-        ally_spawn: centre of the allied formation.
-        enemy_spawn: centre of the enemy formation.
+        walkable: the walkable rectangle ``((x_min, x_max), (y_min, y_max))`` (smaclite's SIMPLE
+            terrain by default); units stay inside it (their centres a radius from its edges) and
+            a move is available only if the point 1 unit ahead is inside it (SMAC's pathing-grid
+            probe). None: the whole map.
+        ally_spawn: centre of the allied formation: smaclite's grid, ``ceil(sqrt(n))`` units per
+            row in slot order, touching (0.05 apart), filled from the bottom-left corner.
+        enemy_spawn: centre of the enemy formation, the same grid mirrored through its centre
+            (filled from the top-right), so that equal teams face each other symmetrically.
         attack_point: where the enemy AI attack-moves to (default: ``ally_spawn``).
         spawn_noise: every unit's spawn point is shifted by an offset drawn uniformly from
             ``[-spawn_noise, spawn_noise]^2`` (the only randomness of the env; 0 for fixed spawns).
@@ -102,6 +136,7 @@ class SkirmishScenario:
     enemies: tuple[str, ...]
     episode_limit: int = 120
     map_size: tuple[float, float] = (32.0, 32.0)
+    walkable: tuple[tuple[float, float], tuple[float, float]] | None = ((0.0, 32.0), (8.0, 24.0))
     ally_spawn: tuple[float, float] = (9.0, 16.0)
     enemy_spawn: tuple[float, float] = (23.0, 16.0)
     attack_point: tuple[float, float] | None = None
@@ -143,10 +178,12 @@ class SkirmishScenario:
         if not (w > 0 and h > 0 and math.isfinite(w) and math.isfinite(h)):
             raise ValueError(f"map_size={self.map_size!r}; expected a finite, positive width and height")
         put("map_size", (w, h))
-        put("ally_spawn", _point(self.ally_spawn, "ally_spawn", (w, h)))
-        put("enemy_spawn", _point(self.enemy_spawn, "enemy_spawn", (w, h)))
+        put("walkable", _rectangle(self.walkable, (w, h)))
+        area = self.walkable
+        put("ally_spawn", _point(self.ally_spawn, "ally_spawn", (w, h), area))
+        put("enemy_spawn", _point(self.enemy_spawn, "enemy_spawn", (w, h), area))
         if self.attack_point is not None:
-            put("attack_point", _point(self.attack_point, "attack_point", (w, h)))
+            put("attack_point", _point(self.attack_point, "attack_point", (w, h), area))
         check_fields(self, "nonnegative_real", "spawn_noise", "reward_negative_scale", "reward_death_value")
         for arg, team in (("ally_positions", self.allies), ("enemy_positions", self.enemies)):
             value = getattr(self, arg)
@@ -154,7 +191,7 @@ class SkirmishScenario:
                 continue
             if isinstance(value, str) or not isinstance(value, Sequence) or len(value) != len(team):
                 raise ValueError(f"{arg}={value!r}; expected {len(team)} (x, y) points, one per unit")
-            put(arg, tuple(_point(p, f"{arg}[{i}]", (w, h)) for i, p in enumerate(value)))
+            put(arg, tuple(_point(p, f"{arg}[{i}]", (w, h), area) for i, p in enumerate(value)))
         check_fields(self, "positive_real", "reward_scale_rate")
         check_fields(self, "real", "reward_win", "reward_defeat")
         check_fields(
