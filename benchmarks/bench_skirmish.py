@@ -4,6 +4,12 @@ Measures the battle core alone and the TorchRL env (``step_and_maybe_reset``, th
 path) at several batch sizes; finished battles are reset as they end. One env-step is one battle
 advancing one step (0.357 s of game time), so ``env-steps/s = B x steps/s``.
 
+Columns: the core eager and with ``compile=True`` (one compiled graph per step, compiled before
+the timing starts), the TorchRL env on both, and JaxMARL's SMAX (``HeuristicEnemySMAX`` on 2s3z,
+random valid actions, ``jit(vmap(step))``: one call per step as an env is driven, and 50 steps
+per call under ``lax.scan``), measured in the same run by ``--smax-python`` (an interpreter with
+``pip install jaxmarl``; default: this one), or "n/a" where jaxmarl does not import.
+
 Usage::
 
     python benchmarks/bench_skirmish.py                      # CPU, B in 1 64 1024 8192
@@ -17,6 +23,11 @@ Anchor (reference/envs.md): smaclite, a per-unit Python re-implementation of SMA
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import subprocess
+import sys
 import time
 
 import torch
@@ -35,8 +46,10 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bench_core(scenario: SkirmishScenario, batch_size: int, device: torch.device, seconds: float) -> float:
-    core = SkirmishCore(scenario, batch_size=batch_size, device=device)
+def bench_core(
+    scenario: SkirmishScenario, batch_size: int, device: torch.device, seconds: float, compile: bool = False
+) -> float:
+    core = SkirmishCore(scenario, batch_size=batch_size, device=device, compile=compile)
 
     def run(steps: int) -> None:
         for _ in range(steps):
@@ -51,8 +64,10 @@ def bench_core(scenario: SkirmishScenario, batch_size: int, device: torch.device
     return _timed(run, batch_size, device, seconds)
 
 
-def bench_torchrl(scenario: SkirmishScenario, batch_size: int, device: torch.device, seconds: float) -> float:
-    env = SkirmishEnv(scenario, batch_size=[batch_size], device=device)
+def bench_torchrl(
+    scenario: SkirmishScenario, batch_size: int, device: torch.device, seconds: float, compile: bool = False
+) -> float:
+    env = SkirmishEnv(scenario, batch_size=[batch_size], device=device, compile_core=compile)
     td = env.reset()
 
     def run(steps: int) -> None:
@@ -64,8 +79,71 @@ def bench_torchrl(scenario: SkirmishScenario, batch_size: int, device: torch.dev
     return _timed(run, batch_size, device, seconds)
 
 
+# Run by --smax-python: env-steps/s of SMAX 2s3z at each B given in argv, one jitted call per step
+# and 50 steps per jitted call (lax.scan). Three warm-up calls: the first call's output state has
+# other weak types than reset's, so the second call traces again.
+_SMAX = r"""
+import json, sys, time
+import jax, jax.numpy as jnp
+from jaxmarl import make
+from jaxmarl.environments.smax import map_name_to_scenario
+
+env = make("HeuristicEnemySMAX", scenario=map_name_to_scenario("2s3z"))
+
+def one_step(key, state):
+    k_act, k_step = jax.random.split(key)
+    avail = env.get_avail_actions(state)
+    keys = jax.random.split(k_act, len(env.agents))
+    acts = {a: jax.random.choice(k, jnp.arange(avail[a].shape[-1]), p=avail[a] / avail[a].sum())
+            for a, k in zip(env.agents, keys)}
+    return env.step(k_step, state, acts)[1]
+
+def bench(batch, chunk, seconds):
+    vstep = jax.vmap(one_step)
+    @jax.jit
+    def run(key, state):
+        def body(carry, _):
+            key, state = carry
+            key, sub = jax.random.split(key)
+            return (key, vstep(jax.random.split(sub, batch), state)), None
+        return jax.lax.scan(body, (key, state), None, length=chunk)[0]
+    key = jax.random.PRNGKey(0)
+    state = jax.vmap(env.reset)(jax.random.split(key, batch))[1]
+    for _ in range(3):
+        key, state = run(key, state)
+    jax.block_until_ready(state)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        key, state = run(key, state)
+        steps += chunk
+    jax.block_until_ready(state)
+    return steps * batch / (time.perf_counter() - start)
+
+seconds = float(sys.argv[1])
+print(json.dumps({b: [bench(int(b), 1, seconds), bench(int(b), 50, seconds)] for b in sys.argv[2:]}))
+"""
+
+
+def bench_smax(python: str, batch_sizes: list[int], seconds: float, threads: int) -> dict[int, list[float]]:
+    """``{B: [env-steps/s one call per step, 50 steps per call]}``, or {} where jaxmarl does not import."""
+    # XLA's CPU backend uses every core by default; OMP_NUM_THREADS mirrors --threads for numpy.
+    try:
+        out = subprocess.run(
+            [python, "-c", _SMAX, str(seconds), *map(str, batch_sizes)],
+            capture_output=True,
+            text=True,
+            timeout=1800,
+            env={**os.environ, "OMP_NUM_THREADS": str(threads)},
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return {}
+    if out.returncode != 0:
+        return {}
+    return {int(b): v for b, v in json.loads(out.stdout.strip().splitlines()[-1]).items()}
+
+
 def _timed(run, batch_size: int, device: torch.device, seconds: float) -> float:
-    run(5)  # warm-up
+    run(5)  # warm-up (and, with compile=True, the compilation)
     _sync(device)
     steps, elapsed, chunk = 0, 0.0, 5
     while elapsed < seconds:
@@ -88,20 +166,32 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (CPU)")
     parser.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
+    parser.add_argument("--smax-python", default=sys.executable, help="an interpreter with jaxmarl")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled columns")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(machine_description())
-    print(f"task {args.task}, device {device}; baseline (not measured here: smaclite is not on PyPI): ")
-    print("smaclite runs 2s3z at ~49 steps/s on a 2-core CPU (reference/envs.md)")
-    print(f"{'substeps':>8} {'B':>7} {'core env-steps/s':>17} {'TorchRL env-steps/s':>20}")
+    print(f"task {args.task}, device {device}; env-steps/s (B battles x steps/s)")
+    smax = bench_smax(args.smax_python, args.batch_sizes, args.seconds, args.threads)
+    print(
+        f"SMAX 2s3z via {args.smax_python}: {'measured' if smax else 'n/a (jaxmarl does not import there)'}"
+    )
+    header = ("core", "core compiled", "TorchRL", "TorchRL compiled", "SMAX per step", "SMAX scan 50")
+    print(f"{'substeps':>8} {'B':>6} " + " ".join(f"{h:>16}" for h in header))
     for substeps in args.substeps:
         kwargs = {} if substeps is None else {"substeps": substeps}
         scenario = SkirmishScenario.from_name(args.task, **kwargs)
         for b in args.batch_sizes:
-            core = bench_core(scenario, b, device, args.seconds)
-            env = bench_torchrl(scenario, b, device, args.seconds)
-            print(f"{scenario.substeps:>8} {b:>7} {core:>17,.0f} {env:>20,.0f}", flush=True)
+            row = [bench_core(scenario, b, device, args.seconds)]
+            row.append(math.nan if args.no_compile else bench_core(scenario, b, device, args.seconds, True))
+            row.append(bench_torchrl(scenario, b, device, args.seconds))
+            row.append(
+                math.nan if args.no_compile else bench_torchrl(scenario, b, device, args.seconds, True)
+            )
+            row += smax.get(b, [math.nan, math.nan])
+            cells = " ".join("n/a".rjust(16) if math.isnan(v) else f"{v:>16,.0f}" for v in row)
+            print(f"{scenario.substeps:>8} {b:>6} {cells}", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Scripted policies (attack-nearest, focus fire, random) in this skirmish env and in smaclite,
-side by side: win rate, time-out rate and mean episode steps (``docs/skirmish_rules.md``).
+side by side: win rate, time-out rate and mean episode steps (``docs/skirmish.md``).
 
 smaclite is not on PyPI: ``pip install git+https://github.com/uoe-agents/smaclite`` (it needs
 numpy, gymnasium, scikit-learn, rtree and pygame); without it only this env's column is printed.

@@ -11,8 +11,8 @@ meta-testing sub-task). A method is an algorithm of ``c3f.algorithms`` trained b
   sub-task alone, from a random init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;
 * the paper's baselines by sequential transfer (each meta-training sub-task in turn, each run
   initialising the next, then the same fine-tuning): ``DCG-transfer``, ``QMIX-transfer``,
-  ``QTRAN-transfer``, ``UPDeT-transfer`` (its transformer's token width is ``--updet-width``), and
-  ``VDN-transfer``, ``IQL-transfer``.
+  ``QTRAN-transfer``, ``UPDeT-transfer`` (its transformer's token width is ``--updet-width``),
+  ``DICG-transfer`` (the Fig. 6 baseline, value-based), and ``VDN-transfer``, ``IQL-transfer``.
 
 The methods of one algorithm share its runs (one ``MetaLearner`` per sequence, algorithm and seed):
 C3F and its FOMAML / Reptile ablations meta-update the same meta-training runs. Every method
@@ -133,6 +133,7 @@ METHODS: dict[str, Method] = {
     "QMIX-transfer": Method("qmix", "transfer"),
     "QTRAN-transfer": Method("qtran", "transfer"),
     "UPDeT-transfer": Method("updet", "transfer"),
+    "DICG-transfer": Method("dicg", "transfer"),
     "VDN-transfer": Method("vdn", "transfer"),
     "IQL-transfer": Method("iql", "transfer"),
     "C3F-QMIX": Method("qmix", "c3f", "maml"),

@@ -1,12 +1,13 @@
 """The algorithms of c3f, as siblings: a config dataclass and a :class:`Algorithm` each.
 
 :data:`ALGORITHMS` names them; :func:`make_algorithm` builds one from its name and config fields.
-DCG is what C3F meta-learns; QMIX, QTRAN and UPDeT are the paper's value-based baselines, IQL and
-VDN the usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
+DCG is what C3F meta-learns; QMIX, QTRAN, UPDeT and DICG are the paper's value-based baselines, IQL
+and VDN the usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
 """
 
 from c3f.algorithms.common import Algorithm, AlgorithmConfig, Components, QLearningAlgorithm, QLearningConfig
 from c3f.algorithms.dcg import DCG, DCGConfig
+from c3f.algorithms.dicg import DICG, DICGConfig
 from c3f.algorithms.iql import IQL, IQLConfig
 from c3f.algorithms.qmix import QMIX, QMIXConfig
 from c3f.algorithms.qtran import QTRAN, QTRANConfig
@@ -16,6 +17,7 @@ from c3f.algorithms.vdn import VDN, VDNConfig
 __all__ = [
     "ALGORITHMS",
     "DCG",
+    "DICG",
     "IQL",
     "QMIX",
     "QTRAN",
@@ -25,6 +27,7 @@ __all__ = [
     "AlgorithmConfig",
     "Components",
     "DCGConfig",
+    "DICGConfig",
     "IQLConfig",
     "QLearningAlgorithm",
     "QLearningConfig",
@@ -36,7 +39,7 @@ __all__ = [
 ]
 
 #: Every algorithm by its name.
-ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN, UPDeT)}
+ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN, UPDeT, DICG)}
 
 
 def make_algorithm(name: str, **config: object) -> Algorithm:
@@ -48,7 +51,7 @@ def make_algorithm(name: str, **config: object) -> Algorithm:
         >>> make_algorithm("ppo")
         Traceback (most recent call last):
         ...
-        ValueError: name='ppo'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran', 'updet']
+        ValueError: name='ppo'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran', 'updet', 'dicg']
     """
     if name not in ALGORITHMS:
         raise ValueError(f"name={name!r}; expected one of {list(ALGORITHMS)}")

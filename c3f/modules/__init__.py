@@ -1,8 +1,10 @@
 """Building blocks: coordination graphs, max-plus, the DCG network, the GRU agents and mixers of the
-value-decomposition baselines, UPDeT's transformer agents, and the actors."""
+value-decomposition baselines, UPDeT's transformer agents, DICG's implicit coordination graph, and
+the actors."""
 
 from c3f.modules.actors import DCGActor, EpsilonGreedyActor, GreedyActionSelector, MaxPlusActionSelector
 from c3f.modules.agents import GRUAgentNetwork
+from c3f.modules.dicg import DICGHead
 from c3f.modules.encoder import MultiAgentGRUEncoder
 from c3f.modules.graph import CoordinationGraph, edge_mask_from_adjacency, edge_mask_from_positions
 from c3f.modules.heads import PayoffHead, StateValueHead, UtilityHead
@@ -28,6 +30,7 @@ __all__ = [
     "StateValueHead",
     "SumMixer",
     "UPDeTAgentNetwork",
+    "DICGHead",
     "UtilityHead",
     "brute_force_argmax",
     "edge_mask_from_adjacency",

@@ -160,7 +160,7 @@ def test_both_teams_dead_in_one_step_is_a_draw():
     assert total == pytest.approx((160 + 10 - 0.5 * 170) / ((10 + 200 + 160) / 20), abs=1e-4)
 
 
-# The scripted policies (128 battles, seeds 0..127); docs/skirmish_rules.md compares them with
+# The scripted policies (128 battles, seeds 0..127); docs/skirmish.md compares them with
 # smaclite. What holds in both envs, and follows from the rules:
 # * random allies never win: a random action attacks with probability ~(attackable)/(6 + attackable)
 #   and walks about otherwise, against an AI that attacks every tick it has a target;
@@ -194,3 +194,43 @@ def test_scripted_policies_on_2s3z_and_1s4z(name, policy):
     else:
         assert out["timeout_rate"] == 0.0, out
     assert math.isfinite(out["steps"])
+
+
+@pytest.mark.slow
+def test_the_compiled_step_plays_the_eager_rules():
+    """``compile=True`` (one graph per step, ~1 min to compile): the same battles as the eager
+    core, step by step from the same state, to float tolerance (the compiler reorders arithmetic)."""
+    scenario = SkirmishScenario.from_name("1s4z_vs_2s3z")
+    eager = SkirmishCore(scenario, batch_size=8, seed=4)
+    compiled = SkirmishCore(scenario, batch_size=8, seed=4, compile=True)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(60):
+        actions = (
+            attack_nearest(eager) if bool(torch.rand((), generator=g) < 0.5) else random_actions(eager, g)
+        )
+        for name in ("pos", "hp", "shield", "cooldown", "since_damage", "target", "moving", "move_goal"):
+            getattr(compiled, name).copy_(getattr(eager, name))  # from the same state every step
+        compiled._refresh()
+        out_e, out_c = eager.step(actions), compiled.step(actions)
+        for key in out_e:
+            torch.testing.assert_close(out_c[key], out_e[key], rtol=1e-4, atol=1e-4)
+        for name in ("pos", "hp", "shield", "cooldown", "observation", "state"):
+            torch.testing.assert_close(getattr(compiled, name), getattr(eager, name), rtol=1e-4, atol=1e-4)
+        for name in ("target", "action_mask", "adjacency", "alive"):
+            assert torch.equal(getattr(compiled, name), getattr(eager, name)), name
+        if eager.done.any():
+            eager.reset(eager.done)
+        for name in ("terminated", "truncated", "won", "step_count", "last_action", "fired_at"):
+            getattr(compiled, name).copy_(getattr(eager, name))
+
+
+def test_compile_must_be_a_bool():
+    with pytest.raises(ValueError, match="compile='yes'; expected a bool"):
+        SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), compile="yes")
+
+
+def test_the_torchrl_env_passes_compile_core_to_its_core():
+    from c3f.envs.skirmish import SkirmishEnv
+
+    assert SkirmishEnv("2s3z_vs_2s3z", compile_core=True).core.compiled
+    assert not SkirmishEnv("2s3z_vs_2s3z").core.compiled

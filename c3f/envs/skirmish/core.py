@@ -243,6 +243,12 @@ class SkirmishCore:
         max_enemies: enemy slots ``M`` (default: ``scenario.n_enemies``).
         device: torch device of all tensors.
         seed: seed of battle 0's generator (battle ``b`` uses ``seed + b``).
+        compile: advance the battles with one ``torch.compile``-d graph per step (the orders, all
+            ticks, the reward and the new observations; the action check stays eager). The same
+            rules, each step a few fused kernels instead of hundreds of small ops: several times
+            the steps per second at small batches, after about a minute of compilation on first
+            use (per process and batch size). Float results may differ from the eager path in
+            the last bits (the compiler reorders arithmetic).
 
     Examples:
         >>> from c3f.envs.skirmish.scenario import SkirmishScenario
@@ -262,6 +268,7 @@ class SkirmishCore:
         max_enemies: int | None = None,
         device: torch.device | str | None = None,
         seed: int = 0,
+        compile: bool = False,
     ) -> None:
         if not isinstance(scenario, SkirmishScenario):
             raise ValueError(f"scenario={scenario!r}; expected a SkirmishScenario")
@@ -283,7 +290,12 @@ class SkirmishCore:
         self.n_types = len(UNIT_TYPES)
         self.dt = STEP_SECONDS / scenario.substeps
         self._passes = 1 if scenario.substeps >= _FINE_SUBSTEPS else 2
-        self._skip_idle_ticks = self.device.type == "cpu"
+        if not isinstance(compile, bool):
+            raise ValueError(f"compile={compile!r}; expected a bool")
+        self.compiled = compile
+        # Skipping a tick's hit resolution when nobody fires is a data-dependent branch: eager on
+        # CPU only (on an accelerator the check costs a device sync; a compiled graph cannot branch).
+        self._skip_idle_ticks = self.device.type == "cpu" and not compile
         type_feats = self.n_types
         ally_feats = 4 + 2 + type_feats + (self.n_actions if scenario.obs_last_action else 0)
         #: per-ally observation size F (80 for SMAC's 5 v 5 Protoss)
@@ -296,6 +308,9 @@ class SkirmishCore:
         )
         self._build_constants()
         self._allocate()
+        if compile:
+            # fullgraph: a graph break would silently fall back to many small eager ops
+            self._advance = torch.compile(self._advance, dynamic=False, fullgraph=True)
         self.seed(seed)
         self.reset()
         # Seed again, so that the first explicit reset draws what this initial one drew (as the
@@ -399,7 +414,6 @@ class SkirmishCore:
         self.target = torch.full((b, u), -1, dtype=torch.long, device=dev)  # unit slot index, -1 none
         self.moving = torch.zeros(b, u, dtype=torch.bool, device=dev)  # allies with a move order
         self.move_goal = torch.zeros(b, u, 2, device=dev)
-        self.last_attacker = torch.full((b, u), -1, dtype=torch.long, device=dev)
         self.fired_at = torch.full((b, u), -1, dtype=torch.long, device=dev)  # during the last step
         self.last_action = torch.full((b, n), -1, dtype=torch.long, device=dev)  # -1: none yet
         self.step_count = torch.zeros(b, dtype=torch.long, device=dev)
@@ -488,7 +502,7 @@ class SkirmishCore:
         self.shield[idx] = self._sh_max
         for t in (self.cooldown, self.since_damage):
             t[idx] = 0.0
-        for t in (self.target, self.last_attacker, self.fired_at, self.last_action):
+        for t in (self.target, self.fired_at, self.last_action):
             t[idx] = -1
         self.moving[idx] = False
         self.move_goal[idx] = self._attack_point  # enemies attack-move there; allies set theirs
@@ -524,7 +538,10 @@ class SkirmishCore:
             >>> sorted(out), out["reward"].shape
             (['reward', 'terminated', 'truncated', 'won'], torch.Size([2]))
         """
-        actions = self._check_actions(actions, strict, name)
+        return self._advance(self._check_actions(actions, strict, name))
+
+    def _advance(self, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+        """:meth:`step` after the action check: the orders, the ticks, reward, outcome, refresh."""
         n = self.n_allies
         active = ~self.done
         active_u = active.unsqueeze(-1)
@@ -626,16 +643,18 @@ class SkirmishCore:
         in_reach = (target >= 0) & (dist.gather(-1, tc.unsqueeze(-1)).squeeze(-1) <= reach)
         fire = in_reach & (self.cooldown < dt) & active_u  # the weapon gets ready during this tick
         # On CPU a tick in which nobody fires (most ticks of a small batch) skips the hit
-        # resolution; on an accelerator the check would cost a device sync, so it always runs.
+        # resolution (see __init__ for where it always runs).
         if self._skip_idle_ticks and not bool(fire.any()):
             shield, damaged = self.shield, torch.zeros_like(fire)
         else:
             hit_damage = torch.where(fire, self._damage + self._bonus * self._armored[tc], 0.0)
-            hp, shield, by = resolve_attacks(
+            hp, shield, _ = resolve_attacks(
                 hp, self.shield, self._armor, tc, hit_damage, self._hit_slots, self._earlier
             )
-            damaged = by >= 0
-            self.last_attacker = torch.where(damaged, by, self.last_attacker)
+            # Every hit lowers the shield or the hit points (by at least MIN_HIT_DAMAGE). (Not
+            # resolve_attacks' last attacker: inside the compiled graph its scatter_reduce "amax"
+            # came out wrong, -1 for a unit that was hit, on torch 2.13 CPU.)
+            damaged = (hp < self.hp) | (shield < self.shield)
             self.fired_at = torch.where(fire, target, self.fired_at)
         # The fire time is the moment the weapon got ready (or the tick start): the remainder of the
         # tick counts toward the next cooldown, so the attack rate is exact at any tick length.
@@ -845,5 +864,5 @@ class SkirmishCore:
     def __repr__(self) -> str:
         return (
             f"SkirmishCore({self.scenario.name}, batch_size={self.batch_size}, n_allies={self.n_allies}, "
-            f"n_enemies={self.n_enemies}, device={self.device})"
+            f"n_enemies={self.n_enemies}, device={self.device}, compile={self.compiled})"
         )

@@ -52,7 +52,7 @@ def make_env(config: SkirmishScenario, **kwargs: Any) -> SkirmishEnv:
     Args:
         config: the task's scenario.
         **kwargs: keyword arguments of :class:`~c3f.envs.skirmish.torchrl_env.SkirmishEnv`
-            (``batch_size``, ``device``, ``max_allies``, ``max_enemies``, ``seed``).
+            (``batch_size``, ``device``, ``max_allies``, ``max_enemies``, ``seed``, ``compile_core``).
 
     Examples:
         >>> env = make_env(TASKS["2s3z_vs_2s3z"], batch_size=[4], max_enemies=6)

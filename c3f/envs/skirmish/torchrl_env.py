@@ -52,6 +52,10 @@ class SkirmishEnv(EnvBase):
             different team sizes share the observation/state/action layout.
         max_enemies: enemy slots ``M`` (default: the scenario's enemies).
         seed: initial seed (battle ``b`` uses ``seed + b``); :meth:`set_seed` re-seeds.
+        compile_core: the core's ``compile`` (one compiled graph per battle step; see
+            :class:`~c3f.envs.skirmish.core.SkirmishCore`). Not TorchRL's own ``compile=`` of
+            every env, which compiles ``step_and_maybe_reset`` as a whole and breaks the graph at
+            the action checks (measured: 7 env-steps/s at B = 1, against 275 eager).
 
     Examples:
         >>> import torch
@@ -75,6 +79,7 @@ class SkirmishEnv(EnvBase):
         max_allies: int | None = None,
         max_enemies: int | None = None,
         seed: int = 0,
+        compile_core: bool = False,
     ) -> None:
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
@@ -91,6 +96,7 @@ class SkirmishEnv(EnvBase):
             max_enemies=max_enemies,
             device=self.device if self.device is not None else "cpu",
             seed=seed,
+            compile=compile_core,
         )
         self.scenario = scenario
         self.n_agents, self.n_actions = self.core.n_allies, self.core.n_actions
