@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase, pad
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ExplorationType
@@ -60,6 +61,7 @@ __all__ = [
     "TrainerConfig",
     "episode_collector",
     "episode_seed",
+    "greedy_episodes",
     "greedy_returns",
 ]
 
@@ -390,7 +392,7 @@ def episode_collector(
     )
 
 
-def greedy_returns(
+def greedy_episodes(
     algorithm: Algorithm,
     params: TensorDictBase | Mapping,
     task: Any,
@@ -398,21 +400,28 @@ def greedy_returns(
     worlds: int,
     seed: int,
     episode_limit: int | None = None,
-) -> list[float]:
-    """The undiscounted returns of the greedy policy (e.g. max-plus for DCG, no exploration) with ``params``
-    on ``worlds`` fixed evaluation worlds: one batched env ``task.make_env(batch_size=[worlds])``
-    seeded ``seed`` (world ``i`` gets ``seed + i``), one episode each. Deterministic; the torch
-    global RNG is left as it was.
+    final_keys: Sequence[NestedKey] = (),
+) -> dict[Any, list[float]]:
+    """One greedy episode (e.g. max-plus for DCG, no exploration) with ``params`` on each of
+    ``worlds`` fixed evaluation worlds: one batched env ``task.make_env(batch_size=[worlds])``
+    seeded ``seed`` (world ``i`` gets ``seed + i``). Deterministic; the torch global RNG is left as
+    it was.
+
+    Returns:
+        ``{"return": undiscounted returns}`` and, for every key of ``final_keys`` (e.g.
+        ``("next", "win")`` of the skirmish env), its value at each episode's last step (the
+        episode metrics c3f's envs write there), one float per world.
 
     Examples:
         >>> from c3f.envs import make_task
-        >>> from c3f.algorithms import DCG, DCGConfig
-        >>> algorithm = DCG(DCGConfig(hidden_size=8))
-        >>> task = make_task("navigation", "1x1")
+        >>> from c3f.algorithms import QMIX, QMIXConfig
+        >>> task = make_task("skirmish", "2s3z_vs_2s3z")
+        >>> algorithm = QMIX(QMIXConfig(hidden_size=8))
         >>> params = algorithm.build(task.make_env()).get_params()
-        >>> first = greedy_returns(algorithm, params, task, worlds=2, seed=7, episode_limit=5)
-        >>> first == greedy_returns(algorithm, params, task, worlds=2, seed=7, episode_limit=5), len(first)
-        (True, 2)
+        >>> out = greedy_episodes(algorithm, params, task, worlds=2, seed=0, episode_limit=3,
+        ...                       final_keys=[("next", "ally_hp_loss")])
+        >>> sorted(out, key=str), len(out["return"])
+        ([('next', 'ally_hp_loss'), 'return'], 2)
     """
     check("worlds", worlds, is_int(worlds) and worlds >= 1, "an int >= 1")
     check("seed", seed, is_int(seed) and seed >= 0, "an int >= 0")
@@ -439,7 +448,38 @@ def greedy_returns(
         torch.random.set_rng_state(rng)
     mask = data.get(("collector", "mask"))
     reward = data.get(("next", "reward")).squeeze(-1)
-    return (reward * mask).sum(-1).tolist()
+    out: dict[Any, list[float]] = {"return": (reward * mask).sum(-1).tolist()}
+    last = (mask.sum(-1) - 1).clamp(min=0)  # [worlds]: each episode's last real step
+    for key in final_keys:
+        value = data.get(key).reshape(worlds, data.shape[1], -1)[..., 0].float()
+        out[key] = value.gather(1, last.unsqueeze(1)).squeeze(1).tolist()
+    return out
+
+
+def greedy_returns(
+    algorithm: Algorithm,
+    params: TensorDictBase | Mapping,
+    task: Any,
+    *,
+    worlds: int,
+    seed: int,
+    episode_limit: int | None = None,
+) -> list[float]:
+    """The undiscounted returns of :func:`greedy_episodes` (the greedy policy with ``params`` on
+    ``worlds`` fixed evaluation worlds seeded ``seed, seed + 1, ...``).
+
+    Examples:
+        >>> from c3f.envs import make_task
+        >>> from c3f.algorithms import DCG, DCGConfig
+        >>> algorithm = DCG(DCGConfig(hidden_size=8))
+        >>> task = make_task("navigation", "1x1")
+        >>> params = algorithm.build(task.make_env()).get_params()
+        >>> first = greedy_returns(algorithm, params, task, worlds=2, seed=7, episode_limit=5)
+        >>> first == greedy_returns(algorithm, params, task, worlds=2, seed=7, episode_limit=5), len(first)
+        (True, 2)
+    """
+    out = greedy_episodes(algorithm, params, task, worlds=worlds, seed=seed, episode_limit=episode_limit)
+    return out["return"]
 
 
 class SubTaskTrainer:

@@ -1,0 +1,44 @@
+"""``examples/skirmish_learning_check.py``, tiny, in a subprocess: outputs, references, resume."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    *("--algorithms", "dicg", "--episodes", "8", "--eval-every", "4", "--eval-battles", "3"),
+    *("--hidden-size", "8", "--batch-episodes", "2", "--episodes-per-poll", "4", "--eps-anneal-steps", "200"),
+]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "skirmish_learning_check.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+
+
+def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path):
+    first = _run(*TINY, "--outdir", str(tmp_path))
+    assert first.returncode == 0, first.stderr[-3000:]
+    with open(tmp_path / "learning_check.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["algorithm"], r["episode"]) for r in rows] == [("dicg", e) for e in ("0", "4", "8")]
+    assert all(0.0 <= float(r["win_rate"]) <= 1.0 for r in rows)
+    table = (tmp_path / "learning_check.md").read_text()
+    assert "attack-nearest" in table and "| dicg | 1 |" in table
+    again = _run(*TINY, "--outdir", str(tmp_path))  # every evaluation is loaded, nothing retrained
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "episode 4:" not in again.stdout
+    assert (tmp_path / "learning_check.md").read_text() == table
+
+
+def test_bad_flags_name_the_flag(tmp_path):
+    out = _run("--algorithms", "ppo", "--outdir", str(tmp_path))
+    assert out.returncode == 2 and "--algorithms 'ppo'" in out.stderr
+    out = _run("--eval-every", "3", "--episodes-per-poll", "2", "--outdir", str(tmp_path))
+    assert out.returncode == 2 and "--eval-every 3" in out.stderr
