@@ -112,6 +112,35 @@ def _progress_callback(bar: Any) -> Callable[[int, dict[str, float]], None]:
     return update
 
 
+def evaluation_stops(eval_every: int, episodes: int) -> list[int]:
+    """The fine-tuning episode counts after which the greedy policy is evaluated: every
+    ``eval_every`` episodes and at the end."""
+    return [*range(eval_every, episodes, eval_every), episodes]
+
+
+def fine_tune_files(stack: contextlib.ExitStack, path: Path | None, name: str) -> tuple[Path, Path, Any]:
+    """The fine-tuning checkpoint ``path`` (None: one in a temporary directory that ``stack``
+    removes), the file of its evaluations (``<name>_evals.pt`` beside it) and the evaluations saved
+    there so far (None: none yet).
+
+    Raises:
+        CheckpointError: the checkpoint exists but its evaluations are gone. The run's checkpoint
+            holds only its latest parameters, so those of the earlier evaluations cannot be made
+            again.
+    """
+    if path is None:
+        path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
+    evals_path = path.with_name(f"{name}_evals.pt")
+    evals = load_checkpoint(evals_path)
+    if evals is None and (path.exists() or backup_path(path).exists()):
+        raise CheckpointError(
+            f"{evals_path} is missing but the fine-tuning checkpoint {path} exists: the "
+            f"evaluations so far are lost; delete {path} (and {backup_path(path)}) to "
+            "fine-tune afresh"
+        )
+    return path, evals_path, evals
+
+
 def _mean_params(params: Sequence[TensorDictBase]) -> TensorDict:
     keys = list(params[0].keys(True, True))
     return TensorDict(
@@ -586,25 +615,11 @@ class MetaLearner:
         ``<name>.pt`` and ``<name>_evals.pt``; the same seed for every protocol), evaluating the
         greedy policy before the first episode and every ``eval_every`` episodes."""
         seed = derive_seed(self.seed, _TEST)  # the same for C3F and the transfer baseline
-        stops = list(range(self.eval_every, self.meta_test_episodes, self.eval_every))
-        stops.append(self.meta_test_episodes)
+        stops = evaluation_stops(self.eval_every, self.meta_test_episodes)
         with contextlib.ExitStack() as stack:
-            path = self._path(name)
-            if path is None:
-                path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
-            # The evaluations so far, saved after each one: a rerun or a resumed run skips them
-            # (their parameters are gone from the run's checkpoint, which only holds the latest).
-            evals_path = path.with_name(f"{name}_evals.pt")
-            evals = load_checkpoint(evals_path)
+            # The evaluations so far, saved after each one: a rerun or a resumed run skips them.
+            path, evals_path, evals = fine_tune_files(stack, self._path(name), name)
             if evals is None:
-                if path.exists() or backup_path(path).exists():
-                    # The run's checkpoint holds only its latest parameters: without the file of
-                    # evaluations, those of the earlier stops cannot be made again.
-                    raise CheckpointError(
-                        f"{evals_path} is missing but the fine-tuning checkpoint {path} exists: the "
-                        f"evaluations so far are lost; delete {path} (and {backup_path(path)}) to "
-                        "fine-tune afresh"
-                    )
                 evals = {"eval_at": [], "eval_returns_all": [], "eval_params": []}
             if not evals["eval_at"]:
                 self._record_eval(evals, 0, init, evals_path)

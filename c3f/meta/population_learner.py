@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -46,7 +45,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from c3f._checks import check, is_int
-from c3f.checkpoint import CheckpointError, backup_path, load_checkpoint, save_checkpoint
+from c3f.checkpoint import CheckpointError, save_checkpoint
 from c3f.console import progress_bar
 from c3f.meta.learner import (
     _JOINT,
@@ -57,6 +56,8 @@ from c3f.meta.learner import (
     MetaLearner,
     MetaResult,
     TransferResult,
+    evaluation_stops,
+    fine_tune_files,
 )
 from c3f.meta.maml import MetaMode
 from c3f.meta.population import PopulationTrainer
@@ -258,22 +259,11 @@ class PopulationMetaLearner:
         members, first = self.members, self.members[0]
         check("inits", inits, len(inits) == len(members), f"one parameter set per member ({len(members)})")
         seeds = [derive_seed(s, _TEST) for s in self.seeds]
-        stops = list(range(first.eval_every, first.meta_test_episodes, first.eval_every))
-        stops.append(first.meta_test_episodes)
+        stops = evaluation_stops(first.eval_every, first.meta_test_episodes)
         init = _stack(inits)
         with contextlib.ExitStack() as stack:
-            path = self._path(name)
-            if path is None:
-                path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
-            evals_path = path.with_name(f"{name}_evals.pt")
-            evals = load_checkpoint(evals_path)
+            path, evals_path, evals = fine_tune_files(stack, self._path(name), name)
             if evals is None:
-                if path.exists() or backup_path(path).exists():
-                    raise CheckpointError(
-                        f"{evals_path} is missing but the fine-tuning checkpoint {path} exists: the "
-                        f"evaluations so far are lost; delete {path} (and {backup_path(path)}) to "
-                        "fine-tune afresh"
-                    )
                 evals = {
                     "seeds": self.seeds,
                     "eval_at": [],
