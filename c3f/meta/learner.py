@@ -112,6 +112,23 @@ def _progress_callback(bar: Any) -> Callable[[int, dict[str, float]], None]:
     return update
 
 
+def checkpoint_file(workdir: Path | None, name: str) -> Path | None:
+    """``workdir/checkpoints/<name>.pt`` (its folder created), None without a ``workdir``."""
+    if workdir is None:
+        return None
+    path = workdir / "checkpoints" / f"{name}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def phase_progress(learner: Any, seeds: str, desc: str, total: int):
+    """The progress display of one phase of ``learner`` (a meta-learner of one seed or of a
+    population). The run's name leads every line: a log of several runs at once stays readable."""
+    key = getattr(learner.sequence, "key", None)
+    run = f"{learner.algorithm.name}{'' if key is None else f' seq{key}'} {seeds}"
+    return progress_bar(f"{run} {desc}", total, learner.progress)
+
+
 def evaluation_stops(eval_every: int, episodes: int) -> list[int]:
     """The fine-tuning episode counts after which the greedy policy is evaluated: every
     ``eval_every`` episodes and at the end."""
@@ -379,17 +396,10 @@ class MetaLearner:
                 )
 
     def _path(self, name: str) -> Path | None:
-        if self.workdir is None:
-            return None
-        path = self.workdir / "checkpoints" / f"{name}.pt"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return path
+        return checkpoint_file(self.workdir, name)
 
     def _bar(self, desc: str, total: int):
-        # The run's name leads every phase's line: a log of several runs at once stays readable.
-        key = getattr(self.sequence, "key", None)
-        run = f"{self.algorithm.name}{'' if key is None else f' seq{key}'} seed{self.seed}"
-        return progress_bar(f"{run} {desc}", total, self.progress)
+        return phase_progress(self, f"seed{self.seed}", desc, total)
 
     def _start_wandb(self, protocol: str) -> None:
         if not self.wandb:

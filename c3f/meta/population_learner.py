@@ -46,7 +46,6 @@ from tensordict import TensorDict, TensorDictBase
 
 from c3f._checks import check, is_int
 from c3f.checkpoint import CheckpointError, save_checkpoint
-from c3f.console import progress_bar
 from c3f.meta.learner import (
     _JOINT,
     _META_TRAIN,
@@ -56,8 +55,10 @@ from c3f.meta.learner import (
     MetaLearner,
     MetaResult,
     TransferResult,
+    checkpoint_file,
     evaluation_stops,
     fine_tune_files,
+    phase_progress,
 )
 from c3f.meta.maml import MetaMode
 from c3f.meta.population import PopulationTrainer
@@ -143,16 +144,10 @@ class PopulationMetaLearner:
 
     # -- helpers ----------------------------------------------------------------------------------
     def _path(self, name: str) -> Path | None:
-        if self.workdir is None:
-            return None
-        path = self.workdir / "checkpoints" / f"{name}.pt"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return path
+        return checkpoint_file(self.workdir, name)
 
     def _bar(self, desc: str, total: int):
-        key = getattr(self.sequence, "key", None)
-        run = f"{self.algorithm.name}{'' if key is None else f' seq{key}'} seeds{self.seeds}"
-        return progress_bar(f"{run} {desc}", total, self.progress)
+        return phase_progress(self, f"seeds{self.seeds}", desc, total)
 
     def _trainer(
         self,
