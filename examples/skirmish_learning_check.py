@@ -85,12 +85,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
 
 
 def run_dir(cfg: Config) -> Path:
-    """``outdir/runs/<hash of the training settings>``: a rerun resumes, changed settings start afresh."""
-    keep = {
-        k: v
-        for k, v in dataclasses.asdict(cfg).items()
-        if k not in ("algorithms", "seeds", "outdir", "threads")
-    }
+    """``outdir/runs/<hash of the training settings>``: a rerun resumes (with more ``--episodes`` it
+    trains on from the last checkpoint), changed settings start afresh."""
+    skip = ("algorithms", "seeds", "outdir", "threads", "episodes")
+    keep = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
     return (
         Path(cfg.outdir) / "runs" / hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
     )
