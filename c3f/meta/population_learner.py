@@ -55,6 +55,7 @@ from c3f.meta.learner import (
     MetaLearner,
     MetaResult,
     TransferResult,
+    _task_name,
     checkpoint_file,
     evaluation_stops,
     fine_tune_files,
@@ -212,19 +213,29 @@ class PopulationMetaLearner:
             )
             self._log_runs("meta_train", "joint/", results)
             return [[result] for result in results]
-        per_task = []
+        per_task = self._sub_task_runs("meta-train", "meta_train", _META_TRAIN, inits, chain=False)
+        return [list(runs) for runs in zip(*per_task, strict=True)]
+
+    def _sub_task_runs(
+        self, label: str, phase: str, phase_id: int, init: TensorDictBase | None, *, chain: bool
+    ) -> list[list[RunResult]]:
+        """One population run per meta-training sub-task, in order (``[task][member]``), checkpoint
+        ``<phase>_<i>.pt``: each from ``init``, or (``chain``) from the previous run's parameters."""
+        first, per_task = self.members[0], []
         for i, task in enumerate(self.train_tasks):
             results = self._train(
-                f"meta-train {i + 1}/{len(self.train_tasks)} {getattr(task, 'name', type(task).__name__)}",
+                f"{label} {i + 1}/{len(self.train_tasks)} {_task_name(task)}",
                 task,
                 first.meta_train_episodes,
-                [derive_seed(s, _META_TRAIN, i) for s in self.seeds],
-                self._path(f"meta_train_{i}"),
-                inits,
+                [derive_seed(s, phase_id, i) for s in self.seeds],
+                self._path(f"{phase}_{i}"),
+                init,
             )
-            self._log_runs("meta_train", f"task{i}/", results)
+            self._log_runs(phase, f"task{i}/", results)
             per_task.append(results)
-        return [list(runs) for runs in zip(*per_task, strict=True)]
+            if chain:
+                init = _stack([r.params for r in results])
+        return per_task
 
     # -- phase 2 ----------------------------------------------------------------------------------
     def meta_update(
@@ -318,19 +329,7 @@ class PopulationMetaLearner:
     def sequential_transfer(self) -> list[TransferResult]:
         """Each member's :meth:`~c3f.meta.MetaLearner.sequential_transfer`: the chain of
         meta-training tasks (the first run from each member's own random init), then fine-tuning."""
-        first, per_task, init = self.members[0], [], None
-        for i, task in enumerate(self.train_tasks):
-            results = self._train(
-                f"transfer {i + 1}/{len(self.train_tasks)} {getattr(task, 'name', type(task).__name__)}",
-                task,
-                first.meta_train_episodes,
-                [derive_seed(s, _TRANSFER, i) for s in self.seeds],
-                self._path(f"transfer_train_{i}"),
-                init,
-            )
-            self._log_runs("transfer_train", f"task{i}/", results)
-            per_task.append(results)
-            init = _stack([r.params for r in results])
+        per_task = self._sub_task_runs("transfer", "transfer_train", _TRANSFER, None, chain=True)
         tests = self.fine_tune([r.params for r in per_task[-1]], "transfer_test")
         return [TransferResult([runs[s] for runs in per_task], test) for s, test in enumerate(tests)]
 
