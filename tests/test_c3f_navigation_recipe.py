@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from c3f.envs.navigation.policies import reference_returns
+from c3f.meta import PopulationMetaLearner
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -164,13 +165,21 @@ def test_a_population_job_trains_its_seeds_together(tmp_path):
     with open(tmp_path / "table.csv", newline="") as f:
         rows = list(csv.reader(f))[1:]
     assert [r[1] for r in rows] == ["C3F", "DCG-scratch", "DCG-multitask"]
-    # a member's results are those of the population's member of that seed
+    # each job member is that seed's member of the population, trained afresh here without the
+    # recipe's folders (same seeds, same results)
     members = recipe.run_job(cfg, 1, "dcg", (3, 5))  # loads the finished runs
-    again = recipe.make_population(cfg, 1, (3, 5), "dcg")
-    tests = recipe.METHODS["C3F"].make_protocol().run_population(again)
+    fresh = PopulationMetaLearner(
+        recipe.make_sequence(cfg, 1),
+        recipe.make_method_algorithm(cfg, "dcg"),
+        seeds=[3, 5],
+        progress=False,
+        **recipe._learner_settings(cfg, 1, "dcg"),
+    )
+    tests = recipe.METHODS["C3F"].make_protocol().run_population(fresh)
     assert [m["seed"] for m in members] == [3, 5]
     for member, test in zip(members, tests, strict=True):
         assert member["methods"]["C3F"]["eval_returns"] == test.test.eval_returns
+        assert member["methods"]["C3F"]["returns"] == test.test.episode_returns
 
 
 def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path):
