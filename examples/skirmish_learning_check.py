@@ -37,8 +37,7 @@ from c3f.algorithms import ALGORITHMS, make_algorithm
 from c3f.console import quiet_third_party_logs
 from c3f.envs import make_task
 from c3f.envs.skirmish.policies import attack_nearest, focus_fire, play, random_actions
-from c3f.meta import SubTaskTrainer, TrainerConfig
-from c3f.meta.training import greedy_episodes
+from c3f.meta import SubTaskTrainer, TrainerConfig, greedy_episodes
 
 EVAL_SEED = 10_000
 

@@ -32,6 +32,7 @@ from c3f.meta.training import (
     derive_seed,
     episode_collector,
     episode_seed,
+    greedy_episodes,
     greedy_returns,
 )
 
@@ -45,6 +46,7 @@ __all__ = [
     "TrainerConfig",
     "episode_collector",
     "episode_seed",
+    "greedy_episodes",
     "greedy_returns",
     "MetaLearner",
     "MetaMode",

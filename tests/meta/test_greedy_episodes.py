@@ -7,8 +7,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from c3f.algorithms import QMIX, QMIXConfig
 from c3f.envs import make_task
 from c3f.envs.conventions import episode_limit
-from c3f.meta import greedy_returns
-from c3f.meta.training import greedy_episodes
+from c3f.meta import greedy_episodes, greedy_returns
 
 
 def test_batched_evaluation_equals_one_rollout_per_world():
