@@ -17,7 +17,9 @@ on the batched env into a uniform transition replay buffer (``TensorDictReplayBu
 * :func:`build_anchor`: the modules, loss, target updater and optimiser for an env.
 * :func:`train_anchor`: one training run, with a greedy evaluation callback every
   ``eval_every_frames`` frames (and at 0); returns an :class:`AnchorResult`.
-* :func:`greedy_return`: the mean undiscounted return of a policy on fixed, seeded evaluation worlds.
+* :func:`greedy_outcomes`: a policy's greedy returns on fixed, seeded evaluation worlds, with the
+  episode metrics of their last steps (the skirmish env's win and health lost);
+  :func:`greedy_return`: the mean of those returns.
 
 Frames are env steps of one world: a batch of ``worlds`` worlds stepped ``steps_per_batch`` times
 is ``worlds * steps_per_batch`` frames. The env must follow :mod:`c3f.envs`' conventions: group
@@ -71,6 +73,7 @@ __all__ = [
     "AnchorResult",
     "VDNAnchorConfig",
     "build_anchor",
+    "greedy_outcomes",
     "greedy_return",
     "replay_batch",
     "train_anchor",
@@ -548,20 +551,24 @@ def _q_tot(parts: AnchorParts, batch: TensorDictBase) -> torch.Tensor:
     return parts.mixer(td).get("chosen_action_value").mean()
 
 
-def greedy_return(
+def greedy_outcomes(
     policy: TensorDictModuleBase,
     task: Any,
     worlds: int = 16,
     seed: int = 12345,
     max_steps: int | None = None,
-) -> float:
-    """Mean undiscounted return of ``policy`` on ``worlds`` fixed evaluation worlds.
+    final_keys: Sequence = (),
+) -> dict[Any, list[float]]:
+    """One greedy episode of ``policy`` on each of ``worlds`` fixed evaluation worlds: its
+    undiscounted return and, for each key of ``final_keys`` (e.g. ``("next", "win")`` of the
+    skirmish env), its value at the episode's last step.
 
     One batched env ``task.make_env(batch_size=[worlds], seed=seed)`` is rolled out for one
     episode limit (``max_steps``, default: the task's ``max_steps`` / ``episode_limit``) with
     ``break_when_any_done=False``, under ``torch.no_grad()``, deterministic exploration and a forked
-    global RNG seeded with ``seed``; a world's rewards after its first episode end are not counted.
-    Deterministic: the same policy, task and seed give the same value.
+    global RNG seeded with ``seed``; a world's steps after its first episode end are not counted.
+    Deterministic: the same policy, task and seed give the same values. The worlds are those
+    :func:`c3f.meta.greedy_episodes` evaluates c3f's algorithms on for the same ``seed``.
 
     Args:
         policy: a TensorDict policy writing ``("agents", "action")`` (e.g. ``AnchorResult.policy``).
@@ -569,16 +576,11 @@ def greedy_return(
         worlds: evaluation worlds (env batch size).
         seed: env seed of the evaluation worlds (world ``b`` is seeded ``seed + b``).
         max_steps: steps to roll out (None: the task's episode limit).
+        final_keys: keys of the rollout whose last-step value to report, one float per world.
 
-    Examples:
-        >>> from c3f.envs import make_task
-        >>> task = make_task("navigation", "I")
-        >>> env = task.make_env(batch_size=[2], seed=0)
-        >>> policy = build_anchor(env, VDNAnchorConfig()).qnet
-        >>> greedy_return(policy, task, worlds=2, seed=3, max_steps=5) == greedy_return(
-        ...     policy, task, worlds=2, seed=3, max_steps=5
-        ... )
-        True
+    Returns:
+        ``{"return": [worlds floats], key: [worlds floats] for key in final_keys}``. A world whose
+        episode has not ended within ``max_steps`` reports its values at the last step rolled out.
     """
     check("worlds", worlds, is_int(worlds) and worlds >= 1, "an int >= 1")
     check("seed", seed, is_int(seed) and seed >= 0, "an int >= 0")
@@ -590,8 +592,37 @@ def greedy_return(
         return env.rollout(limit, p, break_when_any_done=False)
 
     td = _seeded_call(rollout, policy, seed)
-    reward = td.get(("next", "reward"))  # [W, T, 1]
-    done = td.get(("next", "done")).long()
-    first_episode = (done.cumsum(-2) - done) == 0  # up to and including the first done
     env.close()
-    return float((reward * first_episode).sum(-2).mean())
+    reward = td.get(("next", "reward"))[..., 0]  # [W, T]
+    done = td.get(("next", "done"))[..., 0].long()
+    first_episode = (done.cumsum(-1) - done) == 0  # up to and including the first done
+    out: dict[Any, list[float]] = {"return": (reward * first_episode).sum(-1).tolist()}
+    # Each world's first episode end, or its last step if it has not ended.
+    last = torch.where(done.any(-1), done.argmax(-1), torch.full_like(done[:, 0], limit - 1))
+    for key in final_keys:
+        value = td.get(key).reshape(worlds, td.shape[1], -1)[..., 0].float()
+        out[key] = value.gather(1, last.unsqueeze(1)).squeeze(1).tolist()
+    return out
+
+
+def greedy_return(
+    policy: TensorDictModuleBase,
+    task: Any,
+    worlds: int = 16,
+    seed: int = 12345,
+    max_steps: int | None = None,
+) -> float:
+    """Mean undiscounted return of ``policy`` on ``worlds`` fixed evaluation worlds: the mean
+    ``"return"`` of :func:`greedy_outcomes`.
+
+    Examples:
+        >>> from c3f.envs import make_task
+        >>> task = make_task("navigation", "I")
+        >>> env = task.make_env(batch_size=[2], seed=0)
+        >>> policy = build_anchor(env, VDNAnchorConfig()).qnet
+        >>> greedy_return(policy, task, worlds=2, seed=3, max_steps=5) == greedy_return(
+        ...     policy, task, worlds=2, seed=3, max_steps=5
+        ... )
+        True
+    """
+    return float(torch.tensor(greedy_outcomes(policy, task, worlds, seed, max_steps)["return"]).mean())

@@ -9,7 +9,14 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import ExplorationType, RenameTransform, exploration_type
 
-from c3f.anchors import VDNAnchorConfig, build_anchor, greedy_return, replay_batch, train_anchor
+from c3f.anchors import (
+    VDNAnchorConfig,
+    build_anchor,
+    greedy_outcomes,
+    greedy_return,
+    replay_batch,
+    train_anchor,
+)
 from c3f.envs import Task, make_task
 from c3f.envs.navigation.tasks import team_task
 
@@ -356,3 +363,55 @@ def test_greedy_return_is_the_mean_return_of_the_first_episode():
     assert longer == pytest.approx(expected, rel=1e-6)
     with pytest.raises(ValueError, match="^worlds=0; expected an int >= 1"):
         greedy_return(_stop_policy(), PAIR_TASK, worlds=0)
+
+
+def _charge_policy():
+    """Each live agent attacks the highest-slot enemy in range, else walks east (toward the enemy
+    side), else stops; a dead one takes the no-op."""
+
+    def act(mask):
+        preference = torch.zeros(mask.shape[-1])
+        preference[:4] = torch.tensor([1.0, 2.0, 0.0, 0.0])  # no-op, stop, north, south
+        preference[4] = 3.0  # east
+        preference[6:] = 4.0 + torch.arange(mask.shape[-1] - 6)  # attacks
+        return torch.where(mask, preference, -1.0).argmax(-1)
+
+    return TensorDictModule(act, in_keys=[("agents", "action_mask")], out_keys=[("agents", "action")])
+
+
+def test_greedy_outcomes_match_battles_played_one_at_a_time():
+    """Oracle: each world replayed alone (unbatched env of seed ``seed + b``), step by step to its
+    first end. World ``b`` of the batch is the battle of seed ``seed + b``."""
+    from c3f.envs.skirmish.torchrl_env import SkirmishEnv
+
+    task, worlds, seed = make_task("skirmish", "2s3z_vs_2s3z"), 3, 40
+    keys = [("next", "win"), ("next", "ally_hp_loss")]
+    policy = _charge_policy()
+    got = greedy_outcomes(policy, task, worlds=worlds, seed=seed, final_keys=keys)
+    expected = {"return": [], **{k: [] for k in keys}}
+    ended = []
+    for b in range(worlds):
+        env = SkirmishEnv("2s3z_vs_2s3z", seed=seed + b)
+        td, total = env.reset(), 0.0
+        for _ in range(120):
+            td = env.step(policy(td))
+            total += float(td["next", "reward"])
+            if td["next", "done"].item():
+                break
+            td = td["next"]
+        ended.append(td["next", "done"].item())
+        expected["return"].append(total)
+        for k in keys:
+            expected[k].append(float(td[k]))
+    assert all(ended)  # the battles end, so the last-step values are the ends' metrics
+    assert got["return"] == pytest.approx(expected["return"], rel=1e-5, abs=1e-5)
+    for k in keys:
+        assert got[k] == pytest.approx(expected[k], abs=1e-6)
+    first = SkirmishEnv("2s3z_vs_2s3z", batch_size=[worlds], seed=seed).reset()
+    assert all(
+        torch.equal(first["state"][b], SkirmishEnv("2s3z_vs_2s3z", seed=seed + b).reset()["state"])
+        for b in range(worlds)
+    )
+    assert greedy_return(policy, task, worlds=worlds, seed=seed) == pytest.approx(
+        sum(got["return"]) / worlds, rel=1e-6
+    )
