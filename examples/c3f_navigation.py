@@ -101,26 +101,8 @@ from c3f.envs.navigation.policies import reference_returns  # noqa: E402
 from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, PopulationMetaLearner, TrainerConfig  # noqa: E402
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
-from c3f.protocols import Protocol, ProtocolResult, make_protocol  # noqa: E402
+from c3f.protocols import Method, ProtocolResult  # noqa: E402
 from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested  # noqa: E402
-
-
-@dataclass(frozen=True)
-class Method:
-    """One arm of Table I: the algorithm (a ``c3f.algorithms`` name) and the protocol (a
-    ``c3f.protocols`` name; ``mode``: the meta-update of the ``c3f`` protocol)."""
-
-    algorithm: str
-    protocol: str
-    mode: str | None = None
-
-    def make_protocol(self) -> Protocol:
-        return (
-            make_protocol(self.protocol)
-            if self.mode is None
-            else make_protocol(self.protocol, mode=self.mode)
-        )
-
 
 #: Every method by its label (the table's rows, the figures' legends).
 METHODS: dict[str, Method] = {

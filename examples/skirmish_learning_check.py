@@ -37,7 +37,8 @@ from c3f.algorithms import ALGORITHMS, make_algorithm
 from c3f.console import quiet_third_party_logs
 from c3f.envs import make_task
 from c3f.envs.skirmish.policies import attack_nearest, focus_fire, play, random_actions
-from c3f.meta import SubTaskTrainer, TrainerConfig, greedy_episodes
+from c3f.meta import SubTaskTrainer, greedy_episodes
+from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config
 
 EVAL_SEED = 10_000
 
@@ -113,19 +114,17 @@ def train_and_evaluate(cfg: Config, algorithm_name: str, seed: int, rundir: Path
     task = make_task("skirmish", cfg.task)
     algorithm = make_algorithm(
         algorithm_name,
-        hidden_size=cfg.hidden_size,
-        optimizer="adam",
-        lr=5e-4,
-        eps_anneal_steps=cfg.eps_anneal_steps,
+        **{
+            **skirmish_q_learning_settings(),
+            "hidden_size": cfg.hidden_size,
+            "eps_anneal_steps": cfg.eps_anneal_steps,
+        },
     )
-    trainer = TrainerConfig(
+    trainer = skirmish_trainer_config(
         batch_episodes=cfg.batch_episodes,
         buffer_episodes=cfg.buffer_episodes,
         episodes_per_poll=cfg.episodes_per_poll,
         updates_per_episode=cfg.updates_per_episode,
-        target_update="polyak",
-        polyak_tau=0.005,
-        reward_scale=0.2,
     )
     rundir.mkdir(parents=True, exist_ok=True)
     evals_path = rundir / "evals.json"

@@ -6,6 +6,11 @@
 quick and ``--paper`` configurations only change the budgets and the network size). The baselines
 take the same trainer settings and the same :func:`navigation_q_learning_settings`. Why each value,
 with the experiment that chose it, is in ``docs/learning.md``.
+
+:func:`skirmish_trainer_config` and :func:`skirmish_q_learning_settings` are the skirmish
+battles' (``examples/skirmish_learning_check.py`` and the Fig. 6 recipe
+``examples/c3f_skirmish.py``): the learning settings of the TorchRL anchor of issue 12 carried
+over to c3f's episode learners (``docs/skirmish.md``).
 """
 
 from __future__ import annotations
@@ -16,7 +21,13 @@ from c3f.algorithms.common import QLearningConfig
 from c3f.algorithms.dcg import DCGConfig
 from c3f.meta.training import TrainerConfig
 
-__all__ = ["navigation_dcg_config", "navigation_q_learning_settings", "navigation_trainer_config"]
+__all__ = [
+    "navigation_dcg_config",
+    "navigation_q_learning_settings",
+    "navigation_trainer_config",
+    "skirmish_q_learning_settings",
+    "skirmish_trainer_config",
+]
 
 
 def navigation_trainer_config(
@@ -75,3 +86,34 @@ def navigation_dcg_config(**overrides: Any) -> DCGConfig:
         (16, 'adam')
     """
     return DCGConfig(**{**navigation_q_learning_settings(), **overrides})
+
+
+def skirmish_trainer_config(**overrides: Any) -> TrainerConfig:
+    """The trainer settings for the skirmish battles: the anchor's learning signal (the env's
+    reward / 5) and target (Polyak, tau 0.005); 8 battles per poll (one batched env), one gradient
+    step per battle on batches of 32 whole battles from a replay of 2000. ``overrides`` replace any
+    :class:`~c3f.meta.TrainerConfig` field.
+
+    Examples:
+        >>> cfg = skirmish_trainer_config(batch_episodes=8)
+        >>> cfg.reward_scale, cfg.polyak_tau, cfg.batch_episodes
+        (0.2, 0.005, 8)
+    """
+    chosen: dict[str, Any] = dict(
+        reward_scale=0.2,
+        episodes_per_poll=8,
+        updates_per_episode=1,
+        batch_episodes=32,
+        buffer_episodes=2000,
+        target_update="polyak",
+        polyak_tau=0.005,
+    )
+    chosen.update(overrides)
+    return TrainerConfig(**chosen)
+
+
+def skirmish_q_learning_settings() -> dict[str, Any]:
+    """The :class:`~c3f.algorithms.QLearningConfig` fields of every value-based algorithm on the
+    skirmish battles: the anchor's Adam 5e-4 and epsilon 1 -> 0.05 over 50,000 env steps (pymarl's
+    SMAC schedule)."""
+    return dict(optimizer="adam", lr=5e-4, eps_anneal_steps=50_000)

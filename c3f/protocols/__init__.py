@@ -19,7 +19,7 @@ Examples:
     [[0, 1, 2], [0, 1, 2]]
 """
 
-from c3f.protocols.common import Protocol, ProtocolResult
+from c3f.protocols.common import Method, Protocol, ProtocolResult
 from c3f.protocols.meta import MetaLearning
 from c3f.protocols.multitask import MultitaskFineTune
 from c3f.protocols.scratch import FromScratch
@@ -28,6 +28,7 @@ from c3f.protocols.transfer import SequentialTransfer
 __all__ = [
     "PROTOCOLS",
     "FromScratch",
+    "Method",
     "MetaLearning",
     "MultitaskFineTune",
     "Protocol",

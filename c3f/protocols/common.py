@@ -23,7 +23,7 @@ from c3f.meta.training import RunResult
 if TYPE_CHECKING:
     from c3f.meta.population_learner import PopulationMetaLearner
 
-__all__ = ["Protocol", "ProtocolResult"]
+__all__ = ["Method", "Protocol", "ProtocolResult"]
 
 
 @dataclass
@@ -67,3 +67,34 @@ class Protocol(abc.ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
+
+
+@dataclass(frozen=True)
+class Method:
+    """One arm of a comparison (a row of Table I, a line of Fig. 6): an algorithm trained by a
+    protocol.
+
+    Attributes:
+        algorithm: a :data:`c3f.algorithms.ALGORITHMS` name.
+        protocol: a :data:`c3f.protocols.PROTOCOLS` name.
+        mode: the meta-update of the ``"c3f"`` protocol (``"maml"``, ``"fomaml"``, ``"reptile"``);
+            None for the other protocols.
+
+    Examples:
+        >>> Method("dcg", "c3f", "reptile").make_protocol().label
+        'c3f-reptile'
+    """
+
+    algorithm: str
+    protocol: str
+    mode: str | None = None
+
+    def make_protocol(self) -> Protocol:
+        """The protocol of this arm."""
+        from c3f.protocols import make_protocol  # the registry imports this module
+
+        return (
+            make_protocol(self.protocol)
+            if self.mode is None
+            else make_protocol(self.protocol, mode=self.mode)
+        )
