@@ -1,0 +1,646 @@
+"""Fig. 6 of the paper: C3F against QMIX, DCG, DICG and RODE on the skirmish battles' held-out settings.
+
+The paper's StarCraft II experiment: three task groups (Symmetric, Asymmetric I, Asymmetric II) of
+three settings each; each setting is in turn the meta-testing task and the other two of its group
+the meta-training tasks, so there are nine sequences ``"<group>:<held-out setting>"``
+(``c3f.envs.task_sequence("skirmish", key)``, ``--sequences``, ``all`` for the nine). On each, for
+every seed and method (``--methods``, :data:`METHODS`):
+
+* ``C3F``: DCG meta-trained on the two meta-training settings (one run each), the MAML meta-update,
+  then the meta policy fine-tuned on the held-out setting;
+* the baselines ``DCG``, ``QMIX``, ``DICG`` (and ``RODE`` where ``c3f.algorithms`` has it) by
+  sequential transfer: trained on the meta-training settings in turn, then fine-tuned on the
+  held-out setting with the same settings and seed as C3F (``c3f.protocols``);
+* ``anchor`` (``--anchor``, on by default): the TorchRL anchor of issue 12 (``c3f.anchors``: shared
+  MultiAgentMLP 2 x 256 Tanh agents, VDNMixer, QMixerLoss TD(0), SoftUpdate 0.005, Adam 5e-4,
+  32 battles per poll of 800 frames, 100 gradient steps per poll on 256 transitions of a 100k
+  replay, epsilon 1 -> 0.05 over 50k frames, reward / 5) trained from scratch on the held-out
+  setting for ``--anchor-frames``: what TorchRL's own components reach on the same battles.
+
+Every policy is evaluated greedily on the same ``--eval-battles`` fixed battles of the held-out
+setting (seeds 10000, 10001, ...) before fine-tuning and every ``--eval-every`` fine-tuning
+battles: the win rate and the allied health lost (the paper's "alliance loss", 0 = no health lost,
+1 = the whole team dead). The references on those battles are each algorithm's untrained network
+(its random init) and the scripted policies of ``c3f.envs.skirmish.policies`` (random,
+attack-nearest, focus fire).
+
+**The learning check comes first.** On the easiest setting run (``symmetric:2s3z_vs_2s3z`` when
+it is among ``--sequences``, else the first), a method learned when its final win rate minus its
+untrained network's, over seeds, has a 95 % bootstrap interval whose lower end is at least
+:data:`LEARNING_MARGIN`. The comparison table is written only when every method passes; otherwise
+``table.md`` says which did not and gives the learning check alone (the curves are drawn either way,
+for diagnosis).
+
+Outputs, under ``--outdir``:
+
+* ``fig6.csv``: one row per sequence, method, seed and evaluation (fine-tuning battles and frames
+  before it, win rate, allied health lost, greedy return);
+* ``fig6.png``: win rate (top) and allied health lost (bottom) per sequence against the fine-tuning
+  battles, mean over seeds with the 95 % bootstrap band, one line per method, the scripted
+  references dotted;
+* ``table.md``: the learning check, then (if it passes) the final win rate and health lost per
+  sequence and method, mean [95 % CI over seeds], with the frames each method trained on before
+  and during fine-tuning;
+* ``runs/<config hash>/<sequence>/<algorithm>/seed<s>/``: the meta-learners' checkpoints and CSV
+  logs, and each method's evaluations (``<method>_fig6.json``); ``.../anchor/seed<s>.json``. A
+  rerun with the same settings resumes (finished jobs are read back; a killed run continues from
+  its last checkpoint); adding methods, sequences or seeds reuses what is there. The anchor has no
+  checkpoint: a killed anchor run starts again.
+
+The default is a QUICK configuration (``symmetric:2s3z_vs_2s3z``, C3F and QMIX, 2 seeds, 16 battles
+per phase, hidden 16, 8 evaluation battles, a 1,600-frame anchor): a smoke test of the whole
+protocol in about a minute on 2 CPU cores, not a result. ``--paper`` switches to a paper-scale
+budget (the paper does not give its SMAC budget): 1,000 battles per meta-training setting, 3,000
+fine-tuning battles (about 200k frames, the anchor's budget for a win rate of about 0.7 in the
+issue), GRU 64, 32 evaluation battles, 10 seeds, the anchor at 280k frames -- CPU days for the
+nine sequences and five methods on 2 cores. Flags given besides ``--paper`` override its values.
+
+Run:
+    python examples/c3f_skirmish.py [--sequences symmetric:2s3z_vs_2s3z] [--methods C3F,DCG,QMIX,DICG]
+        [--seeds 0,1] [--paper] [--meta-train-episodes 16] [--meta-test-episodes 16] [--eval-every 8]
+        [--no-anchor] [--anchor-frames 1600] [--outdir runs/c3f_skirmish] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from c3f.algorithms import ALGORITHMS, Algorithm, make_algorithm  # noqa: E402
+from c3f.anchors import VDNAnchorConfig, greedy_outcomes, train_anchor  # noqa: E402
+from c3f.console import quiet_third_party_logs  # noqa: E402
+from c3f.envs import task_sequence  # noqa: E402
+from c3f.envs.skirmish.policies import attack_nearest, focus_fire, play, random_actions  # noqa: E402
+from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
+from c3f.evaluation import bootstrap_ci  # noqa: E402
+from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
+from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
+from c3f.protocols import Method  # noqa: E402
+
+#: Fig. 6's methods by label (RODE joins when ``c3f.algorithms`` has it).
+METHODS: dict[str, Method] = {
+    "C3F": Method("dcg", "c3f", "maml"),
+    "DCG": Method("dcg", "transfer"),
+    "QMIX": Method("qmix", "transfer"),
+    "DICG": Method("dicg", "transfer"),
+    **({"RODE": Method("rode", "transfer")} if "rode" in ALGORITHMS else {}),
+}
+#: The label of the TorchRL anchor in the outputs.
+ANCHOR = "anchor"
+#: The evaluation battles are seeded EVAL_SEED, EVAL_SEED + 1, ... (disjoint from training's).
+EVAL_SEED = 10_000
+#: The easiest setting, where the learning check runs.
+EASIEST = "symmetric:2s3z_vs_2s3z"
+#: A method learned when the lower end of the 95 % interval of (final - untrained) win rate is at
+#: least this: one battle in ten more than its untrained network wins, with confidence over seeds.
+LEARNING_MARGIN = 0.1
+#: The episode metrics read at every evaluation battle's last step.
+FINAL_KEYS = (("next", "win"), ("next", "ally_hp_loss"))
+
+
+@dataclass
+class Config:
+    """Every setting of the recipe; each field is also a ``--flag`` (booleans are switches)."""
+
+    sequences: str = EASIEST  # comma-separated "<group>:<held-out setting>" keys, or "all"
+    methods: str = "C3F,QMIX"  # comma-separated labels of METHODS, or "all"
+    seeds: str = "0,1"  # comma-separated run seeds
+    meta_train_episodes: int = 16  # battles per meta-training setting
+    meta_test_episodes: int = 16  # fine-tuning battles on the held-out setting
+    eval_every: int = 8  # fine-tuning battles between greedy evaluations
+    eval_battles: int = 8  # fixed battles per evaluation
+    hidden_size: int = 16  # GRU size of every algorithm's agents
+    episode_limit: int = 0  # battle length override for every setting (0: the settings' own, 120 steps)
+    batch_episodes: int = 8  # battles per gradient step
+    meta_batch_episodes: int = 4  # battles of each MAML support and query batch
+    buffer_episodes: int = 2000  # replay capacity in battles
+    episodes_per_poll: int = 8  # battles collected at once (one batched env); divides every count
+    updates_per_episode: int = 1  # gradient steps per collected battle
+    eps_anneal_steps: int = 50_000  # env steps of the linear epsilon schedule, 1 -> 0.05
+    fine_tune_eps_start: float = 0.3  # every method's fine-tuning starts from this epsilon ...
+    fine_tune_eps_anneal_steps: int = 20_000  # ... and anneals it to 0.05 over this many env steps
+    # The meta-update rates of the navigation recipe (chosen there; not tuned on the battles).
+    alpha: float = 0.01
+    beta_utility: float = 0.002
+    beta_payoff: float = 0.0016
+    anchor: bool = True  # run the TorchRL anchor on every held-out setting
+    anchor_frames: int = 1600  # the anchor's training frames (multiples of its 800-frame poll)
+    anchor_eval_every_frames: int = 800
+    checkpoint_every: int = 8  # battles between the checkpoints of every training run
+    bootstrap_resamples: int = 10_000
+    outdir: str = "runs/c3f_skirmish"
+    threads: int = 1  # torch intra-op threads
+    paper: bool = False  # the paper-scale configuration (PAPER below)
+
+
+#: ``--paper``: a paper-scale budget (the paper gives none for its SMAC runs); not run by the tests.
+PAPER = dict(
+    sequences="all",
+    methods="all",
+    seeds=",".join(str(s) for s in range(10)),
+    meta_train_episodes=1000,
+    meta_test_episodes=3000,
+    eval_every=200,
+    eval_battles=32,
+    hidden_size=64,
+    batch_episodes=32,
+    meta_batch_episodes=16,
+    anchor_frames=280_000,
+    anchor_eval_every_frames=40_000,
+    checkpoint_every=200,
+)
+
+#: The anchor's settings: the issue's, fixed (only its budget is a flag).
+ANCHOR_CONFIG = VDNAnchorConfig(
+    mixer="vdn",
+    hidden_size=256,
+    depth=2,
+    activation="tanh",
+    worlds=32,
+    steps_per_batch=25,
+    buffer_size=100_000,
+    batch_size=256,
+    updates_per_batch=100,
+    lr=5e-4,
+    gamma=0.99,
+    tau=0.005,
+    max_grad_norm=10.0,
+    eps_anneal_frames=50_000,
+    reward_loc=0.0,
+    reward_scale=5.0,
+)
+
+
+def parse_config(argv: list[str] | None = None) -> Config:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for field in dataclasses.fields(Config):
+        flag = f"--{field.name.replace('_', '-')}"
+        if field.type == "bool" and field.default:
+            parser.add_argument(f"--no-{field.name.replace('_', '-')}", dest=field.name, action="store_false")
+        elif field.type == "bool":
+            parser.add_argument(flag, action="store_true")
+        else:
+            parser.add_argument(flag, type=type(field.default), default=None)
+    args = vars(parser.parse_args(argv))
+    base = {**dataclasses.asdict(Config()), **(PAPER if args["paper"] else {})}
+    cfg = Config(**{k: (base[k] if v is None else v) for k, v in args.items()})
+    try:
+        sequences, methods, seeds = sequence_list(cfg), method_list(cfg), seed_list(cfg)
+    except ValueError as error:
+        parser.error(str(error))
+    if not sequences or not methods or not seeds:
+        parser.error(
+            f"--sequences {cfg.sequences!r} --methods {cfg.methods!r} --seeds {cfg.seeds!r}; expected each non-empty"
+        )
+    for name in (
+        "meta_train_episodes",
+        "meta_test_episodes",
+        "eval_every",
+        "eval_battles",
+        "hidden_size",
+        "batch_episodes",
+        "meta_batch_episodes",
+        "buffer_episodes",
+        "episodes_per_poll",
+        "updates_per_episode",
+        "eps_anneal_steps",
+        "fine_tune_eps_anneal_steps",
+        "anchor_frames",
+        "anchor_eval_every_frames",
+        "checkpoint_every",
+        "bootstrap_resamples",
+        "threads",
+    ):
+        if getattr(cfg, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
+    if cfg.episode_limit < 0:
+        parser.error(f"--episode-limit {cfg.episode_limit}; expected an int >= 0 (0: the settings' own)")
+    for name in ("meta_train_episodes", "meta_test_episodes", "eval_every"):
+        if getattr(cfg, name) % cfg.episodes_per_poll:
+            parser.error(
+                f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
+                f"--episodes-per-poll {cfg.episodes_per_poll}"
+            )
+    if cfg.meta_test_episodes % cfg.eval_every:
+        parser.error(
+            f"--eval-every {cfg.eval_every}; expected a divisor of --meta-test-episodes {cfg.meta_test_episodes}"
+        )
+    poll = ANCHOR_CONFIG.frames_per_batch
+    for name in ("anchor_frames", "anchor_eval_every_frames"):
+        if getattr(cfg, name) % poll:
+            parser.error(
+                f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of the anchor's poll, {poll} frames"
+            )
+    if "C3F" in methods and 2 * cfg.meta_batch_episodes > cfg.meta_train_episodes:
+        parser.error(
+            f"--meta-batch-episodes {cfg.meta_batch_episodes}; expected at most half of "
+            f"--meta-train-episodes {cfg.meta_train_episodes} (C3F's support + query batches of distinct battles)"
+        )
+    if not 0 <= cfg.fine_tune_eps_start <= 1:  # (False for NaN too)
+        parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
+    for name in ("alpha", "beta_utility", "beta_payoff"):
+        if not (math.isfinite(getattr(cfg, name)) and getattr(cfg, name) >= 0):
+            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a finite float >= 0")
+    return cfg
+
+
+def sequence_list(cfg: Config) -> list[str]:
+    if cfg.sequences == "all":
+        return list(SEQUENCES)
+    keys = list(dict.fromkeys(k.strip() for k in cfg.sequences.split(",") if k.strip()))
+    unknown = [k for k in keys if k not in SEQUENCES]
+    if unknown:
+        raise ValueError(
+            f"--sequences {cfg.sequences!r}: {unknown} unknown; expected 'all' or keys of {list(SEQUENCES)}"
+        )
+    return keys
+
+
+def method_list(cfg: Config) -> list[str]:
+    if cfg.methods == "all":
+        return list(METHODS)
+    labels = list(dict.fromkeys(m.strip() for m in cfg.methods.split(",") if m.strip()))
+    unknown = [m for m in labels if m not in METHODS]
+    if unknown:
+        raise ValueError(
+            f"--methods {cfg.methods!r}: {unknown} unknown; expected 'all' or labels of {list(METHODS)}"
+        )
+    return labels
+
+
+def seed_list(cfg: Config) -> list[int]:
+    try:
+        seeds = [int(s) for s in cfg.seeds.split(",") if s.strip()]
+    except ValueError:
+        seeds = [-1]
+    if any(s < 0 for s in seeds):
+        raise ValueError(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
+    return seeds
+
+
+def run_dir(cfg: Config) -> Path:
+    """``outdir/runs/<hash of the training settings>``: reruns resume, changed settings start afresh
+    (the sequences, methods and seeds run are not training settings: adding some reuses the rest)."""
+    skip = (
+        "sequences",
+        "methods",
+        "seeds",
+        "outdir",
+        "threads",
+        "checkpoint_every",
+        "bootstrap_resamples",
+        "paper",
+    )
+    keep = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
+    return (
+        Path(cfg.outdir) / "runs" / hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
+    )
+
+
+def _folder(sequence: str) -> str:
+    return sequence.replace(":", "-")
+
+
+def make_sequence(cfg: Config, sequence: str):
+    """The task sequence, every setting's episode limit replaced if asked."""
+    seq = task_sequence("skirmish", sequence)
+    if cfg.episode_limit <= 0:
+        return seq
+
+    def cut(task):
+        return task.replace_config(episode_limit=cfg.episode_limit)
+
+    return dataclasses.replace(
+        seq, train_tasks=tuple(cut(t) for t in seq.train_tasks), test_task=cut(seq.test_task)
+    )
+
+
+# -- the learners and their evaluations -----------------------------------------------------------
+def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Algorithm:
+    """The algorithm ``name`` for the training runs, or (``fine_tune``) for the fine-tuning."""
+    settings = {
+        **skirmish_q_learning_settings(),
+        "hidden_size": cfg.hidden_size,
+        "eps_anneal_steps": cfg.eps_anneal_steps,
+    }
+    algorithm = make_algorithm(name, **settings)
+    if fine_tune:
+        algorithm = algorithm.replace(
+            eps_start=cfg.fine_tune_eps_start, eps_anneal_steps=cfg.fine_tune_eps_anneal_steps
+        )
+    return algorithm
+
+
+def make_learner(cfg: Config, sequence: str, seed: int, algorithm: str) -> MetaLearner:
+    """The meta-learner of one sequence, algorithm and seed, shared by every method of the algorithm."""
+    return MetaLearner(
+        make_sequence(cfg, sequence),
+        make_method_algorithm(cfg, algorithm),
+        trainer=skirmish_trainer_config(
+            batch_episodes=cfg.batch_episodes,
+            buffer_episodes=cfg.buffer_episodes,
+            episodes_per_poll=cfg.episodes_per_poll,
+            updates_per_episode=cfg.updates_per_episode,
+        ),
+        # beta_payoff names DCG's payoff group; the other algorithms have none
+        rates=MetaRates(alpha=cfg.alpha, beta=cfg.beta_utility, groups={"payoff": cfg.beta_payoff}),
+        meta_train_episodes=cfg.meta_train_episodes,
+        meta_test_episodes=cfg.meta_test_episodes,
+        support_batch_episodes=cfg.meta_batch_episodes,
+        query_batch_episodes=cfg.meta_batch_episodes,
+        eval_every=cfg.eval_every,
+        # the learner's own greedy evaluation (returns only) is kept minimal: the battles of the
+        # figure are played by evaluate_params on the parameters it saves at every evaluation
+        eval_episodes=1,
+        fine_tune_algorithm=make_method_algorithm(cfg, algorithm, fine_tune=True),
+        checkpoint_every=cfg.checkpoint_every,
+        seed=seed,
+        workdir=run_dir(cfg) / _folder(sequence) / algorithm / f"seed{seed}",
+    )
+
+
+def evaluate_params(cfg: Config, algorithm: Algorithm, params, task) -> dict[str, float]:
+    """Win rate, allied health lost and return of the greedy policy on the fixed evaluation battles."""
+    out = greedy_episodes(
+        algorithm, params, task, worlds=cfg.eval_battles, seed=EVAL_SEED, final_keys=FINAL_KEYS
+    )
+    return {
+        "win": float(np.mean(out[FINAL_KEYS[0]])),
+        "ally_hp_loss": float(np.mean(out[FINAL_KEYS[1]])),
+        "return": float(np.mean(out["return"])),
+    }
+
+
+def _save_json(value, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(value, indent=1))
+    tmp.replace(path)  # atomic: a killed run never leaves half a file
+
+
+def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
+    """One method on one sequence and seed: ``{"evals": [{"episode", "frames", "win",
+    "ally_hp_loss", "return"}], "untrained": {...}, "pretrain_frames"}``; read back when done."""
+    method = METHODS[label]
+    learner = make_learner(cfg, sequence, seed, method.algorithm)
+    path = learner.workdir / f"{label}_fig6.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    result = method.make_protocol().run(learner)
+    test = result.test
+    lengths = np.cumsum([0.0, *(m["length"] for m in test.episode_metrics)])
+    algorithm = learner.fine_tune_algorithm
+    evals = [
+        {
+            "episode": episode,
+            "frames": float(lengths[episode]),
+            **evaluate_params(cfg, algorithm, params, learner.test_task),
+        }
+        for episode, params in zip(test.eval_at, test.eval_params, strict=True)
+    ]
+    out = {
+        "evals": evals,
+        # the algorithm's random init (the meta-training runs' common theta_0) on the same battles
+        "untrained": evaluate_params(cfg, algorithm, learner.initial_params(), learner.test_task),
+        "pretrain_frames": float(sum(m["length"] for r in result.train_results for m in r.episode_metrics)),
+    }
+    _save_json(out, path)
+    return out
+
+
+def run_anchor(cfg: Config, sequence: str, seed: int) -> dict:
+    """The TorchRL anchor from scratch on the held-out setting, evaluated on the same battles."""
+    path = run_dir(cfg) / _folder(sequence) / ANCHOR / f"seed{seed}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    task = make_sequence(cfg, sequence).test_task
+    evals: list[dict] = []
+
+    def evaluate(policy) -> float:
+        out = greedy_outcomes(policy, task, worlds=cfg.eval_battles, seed=EVAL_SEED, final_keys=FINAL_KEYS)
+        evals.append(
+            {
+                "win": float(np.mean(out[FINAL_KEYS[0]])),
+                "ally_hp_loss": float(np.mean(out[FINAL_KEYS[1]])),
+                "return": float(np.mean(out["return"])),
+            }
+        )
+        return evals[-1]["win"]
+
+    result = train_anchor(
+        task,
+        ANCHOR_CONFIG,
+        total_frames=cfg.anchor_frames,
+        seed=seed,
+        eval_every_frames=cfg.anchor_eval_every_frames,
+        evaluate=evaluate,
+    )
+    for row, (frames, episodes, _) in zip(evals, result.evaluations, strict=True):
+        row.update(episode=episodes, frames=float(frames))
+    out = {"evals": evals, "untrained": dict(evals[0]), "pretrain_frames": 0.0}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _save_json(out, path)
+    return out
+
+
+def references(cfg: Config, sequence: str) -> dict[str, dict[str, float]]:
+    """The scripted policies on the evaluation battles of the held-out setting."""
+    scenario = make_sequence(cfg, sequence).test_task.config
+    generator = torch.Generator().manual_seed(0)
+    policies = {
+        "random": lambda core: random_actions(core, generator),
+        "attack-nearest": attack_nearest,
+        "focus fire": focus_fire,
+    }
+    out = {}
+    for name, policy in policies.items():
+        played = play(scenario, policy, battles=cfg.eval_battles, seed=EVAL_SEED)
+        out[name] = {"win": played["win_rate"], "ally_hp_loss": played["ally_hp_loss"]}
+    return out
+
+
+# -- the learning check, the table and the figure -------------------------------------------------
+def labels(cfg: Config) -> list[str]:
+    return [*method_list(cfg), *([ANCHOR] if cfg.anchor else [])]
+
+
+def learning_check(cfg: Config, runs: dict) -> tuple[str, list[dict]]:
+    """On the easiest setting run, per method: the final and untrained win rates over seeds and
+    whether the method learned (:data:`LEARNING_MARGIN`). ``runs[(sequence, label, seed)]`` are
+    :func:`run_method` / :func:`run_anchor` outputs."""
+    sequences = sequence_list(cfg)
+    setting = EASIEST if EASIEST in sequences else sequences[0]
+    rows = []
+    for label in labels(cfg):
+        arms = [runs[(setting, label, s)] for s in seed_list(cfg)]
+        final = np.array([a["evals"][-1]["win"] for a in arms])
+        untrained = np.array([a["untrained"]["win"] for a in arms])
+        gain = bootstrap_ci(final - untrained, n_resamples=cfg.bootstrap_resamples)
+        rows.append(
+            {
+                "method": label,
+                "untrained": float(untrained.mean()),
+                "final": bootstrap_ci(final, n_resamples=cfg.bootstrap_resamples),
+                "gain": gain,
+                "learned": bool(gain[1] >= LEARNING_MARGIN),
+            }
+        )
+    return setting, rows
+
+
+def _ci(values) -> str:
+    mean, lo, hi = values
+    return f"{mean:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
+    setting, check = learning_check(cfg, runs)
+    seeds = seed_list(cfg)
+    lines = [
+        f"# Fig. 6: {len(sequence_list(cfg))} held-out setting(s), {len(seeds)} seed(s)",
+        "",
+        f"{cfg.meta_train_episodes} battles per meta-training setting, {cfg.meta_test_episodes} fine-tuning "
+        f"battles, GRU {cfg.hidden_size}; greedy evaluations on {cfg.eval_battles} fixed battles; anchor "
+        f"{cfg.anchor_frames} frames. Mean [95 % percentile-bootstrap CI over seeds]"
+        + (" (one seed: the interval is the point)." if len(seeds) == 1 else "."),
+        "",
+        f"## Learning check on {setting}",
+        "",
+        f"Learned: the lower end of the interval of (final - untrained) win rate is >= {LEARNING_MARGIN}.",
+        "",
+        "| method | untrained win | final win | gain | learned |",
+        "|---|---|---|---|---|",
+    ]
+    for row in check:
+        lines.append(
+            f"| {row['method']} | {row['untrained']:.2f} | {_ci(row['final'])} | {_ci(row['gain'])} | "
+            f"{'yes' if row['learned'] else 'no'} |"
+        )
+    ref = refs[setting]
+    lines += [
+        "",
+        "Scripted on the same battles: " + ", ".join(f"{k} {v['win']:.2f}" for k, v in ref.items()) + ".",
+    ]
+    failed = [row["method"] for row in check if not row["learned"]]
+    lines.append("")
+    if failed:
+        lines.append(
+            f"**Learning check failed for {', '.join(failed)}: the comparison is not reported.** The "
+            "curves of fig6.png and the rows of fig6.csv are there for diagnosis."
+        )
+    else:
+        lines += [
+            "## Comparison after fine-tuning",
+            "",
+            "| setting | method | frames before | frames fine-tuning | final win | final allied hp lost |",
+            "|---|---|---|---|---|---|",
+        ]
+        for sequence in sequence_list(cfg):
+            for label in labels(cfg):
+                arms = [runs[(sequence, label, s)] for s in seeds]
+                win = bootstrap_ci([a["evals"][-1]["win"] for a in arms], n_resamples=cfg.bootstrap_resamples)
+                hp = bootstrap_ci(
+                    [a["evals"][-1]["ally_hp_loss"] for a in arms], n_resamples=cfg.bootstrap_resamples
+                )
+                before = np.mean([a["pretrain_frames"] for a in arms])
+                during = np.mean([a["evals"][-1]["frames"] for a in arms])
+                lines.append(
+                    f"| {sequence} | {label} | {before:.0f} | {during:.0f} | {_ci(win)} | {_ci(hp)} |"
+                )
+    text = "\n".join(lines) + "\n"
+    (outdir / "table.md").write_text(text)
+    return text
+
+
+def write_csv(cfg: Config, runs: dict, outdir: Path) -> None:
+    with open(outdir / "fig6.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["sequence", "method", "seed", "episode", "frames", "win", "ally_hp_loss", "return"])
+        for (sequence, label, seed), arm in runs.items():
+            for e in arm["evals"]:
+                writer.writerow(
+                    [
+                        sequence,
+                        label,
+                        seed,
+                        e["episode"],
+                        e["frames"],
+                        e["win"],
+                        e["ally_hp_loss"],
+                        e["return"],
+                    ]
+                )
+
+
+def plot_fig6(cfg: Config, runs: dict, refs: dict, path: Path) -> None:
+    sequences, seeds = sequence_list(cfg), seed_list(cfg)
+    fig = Figure(figsize=(4 * len(sequences), 6.5))
+    FigureCanvasAgg(fig)
+    for column, sequence in enumerate(sequences):
+        for row, (metric, name) in enumerate((("win", "win rate"), ("ally_hp_loss", "allied hp lost"))):
+            ax = fig.add_subplot(2, len(sequences), row * len(sequences) + column + 1)
+            for label in labels(cfg):
+                arms = [runs[(sequence, label, s)]["evals"] for s in seeds]
+                x = [e["episode"] for e in arms[0]]
+                values = np.array([[e[metric] for e in evals] for evals in arms])
+                mean, lo, hi = bootstrap_ci(values, n_resamples=cfg.bootstrap_resamples)
+                ax.plot(x, mean, marker="o", markersize=3, label=label)
+                ax.fill_between(x, lo, hi, alpha=0.2)
+            for k, (ref, value) in enumerate(refs[sequence].items()):
+                ax.axhline(value[metric], color="grey", linestyle=(0, (1, 1 + k)), linewidth=1, label=ref)
+            ax.set_ylim(-0.05, 1.05)
+            ax.set_xlabel("fine-tuning battles")
+            if column == 0:
+                ax.set_ylabel(name)
+            if row == 0:
+                ax.set_title(sequence, fontsize=9)
+    fig.axes[0].legend(fontsize=7)
+    fig.suptitle(f"Greedy evaluations, mean over {len(seeds)} seed(s), 95 % bootstrap CI", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def main(argv: list[str] | None = None) -> None:
+    quiet_third_party_logs()
+    cfg = parse_config(argv)
+    torch.set_num_threads(cfg.threads)
+    outdir = Path(cfg.outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    runs, refs = {}, {}
+    for sequence in sequence_list(cfg):
+        refs[sequence] = references(cfg, sequence)
+        for seed in seed_list(cfg):
+            for label in method_list(cfg):
+                runs[(sequence, label, seed)] = run_method(cfg, sequence, seed, label)
+                print(
+                    f"{sequence} {label} seed {seed}: final win rate {runs[(sequence, label, seed)]['evals'][-1]['win']:.2f}",
+                    flush=True,
+                )
+            if cfg.anchor:
+                runs[(sequence, ANCHOR, seed)] = run_anchor(cfg, sequence, seed)
+                print(
+                    f"{sequence} {ANCHOR} seed {seed}: final win rate {runs[(sequence, ANCHOR, seed)]['evals'][-1]['win']:.2f}",
+                    flush=True,
+                )
+    write_csv(cfg, runs, outdir)
+    plot_fig6(cfg, runs, refs, outdir / "fig6.png")
+    print(write_table(cfg, runs, refs, outdir))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

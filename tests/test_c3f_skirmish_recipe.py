@@ -1,0 +1,169 @@
+"""``examples/c3f_skirmish.py`` (Fig. 6): a tiny run as a user would, resume, the learning check's
+verdict against hand-made outcomes, and bad flags."""
+
+import csv
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = importlib.util.spec_from_file_location("c3f_skirmish", ROOT / "examples" / "c3f_skirmish.py")
+recipe = importlib.util.module_from_spec(SPEC)
+sys.modules["c3f_skirmish"] = recipe  # dataclasses look their module up there
+SPEC.loader.exec_module(recipe)
+
+TINY = [
+    *("--seeds", "0", "--meta-train-episodes", "4", "--meta-test-episodes", "4", "--eval-every", "2"),
+    *("--episode-limit", "15", "--eval-battles", "3", "--hidden-size", "8", "--batch-episodes", "2"),
+    *("--meta-batch-episodes", "2", "--episodes-per-poll", "2", "--anchor-frames", "800"),
+    *("--anchor-eval-every-frames", "800", "--bootstrap-resamples", "200"),
+]
+
+
+def test_tiny_run_writes_the_figure_the_table_and_resumes(tmp_path):
+    args = [*TINY, "--methods", "C3F,QMIX", "--outdir", str(tmp_path)]
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "c3f_skirmish.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    with open(tmp_path / "fig6.csv") as f:
+        rows = list(csv.DictReader(f))
+    # two methods at fine-tuning battles 0, 2, 4, and the anchor at frames 0 and 800
+    assert sorted((r["method"], int(r["episode"])) for r in rows if r["method"] != "anchor") == [
+        ("C3F", 0),
+        ("C3F", 2),
+        ("C3F", 4),
+        ("QMIX", 0),
+        ("QMIX", 2),
+        ("QMIX", 4),
+    ]
+    anchor = [r for r in rows if r["method"] == "anchor"]
+    assert [float(r["frames"]) for r in anchor] == [0.0, 800.0]
+    for r in rows:
+        assert 0 <= float(r["win"]) <= 1 and 0 <= float(r["ally_hp_loss"]) <= 1
+        # a win rate over 3 battles is a multiple of 1/3
+        assert float(r["win"]) * 3 == pytest.approx(round(float(r["win"]) * 3))
+    # the frames before an evaluation are the fine-tuning battles' lengths, each <= the limit
+    qmix = {int(r["episode"]): float(r["frames"]) for r in rows if r["method"] == "QMIX"}
+    assert qmix[0] == 0 and 2 <= qmix[2] <= 30 and qmix[2] < qmix[4] <= qmix[2] + 30
+    table = (tmp_path / "table.md").read_text()
+    for label in ("C3F", "QMIX", "anchor"):
+        assert f"| {label} |" in table
+    assert (tmp_path / "fig6.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # the stored evaluation of the last fine-tuned QMIX policy is that policy's, played again
+    cfg = recipe.parse_config(args)
+    learner = recipe.make_learner(cfg, recipe.EASIEST, 0, "qmix")
+    saved = json.loads((learner.workdir / "QMIX_fig6.json").read_text())
+    test = recipe.METHODS["QMIX"].make_protocol().run(learner).test  # read back from the checkpoints
+    again = recipe.evaluate_params(cfg, learner.fine_tune_algorithm, test.eval_params[-1], learner.test_task)
+    assert {**saved["evals"][-1], **again} == saved["evals"][-1]
+
+    # a rerun reads every finished job back: nothing trains, the same table comes out
+    rerun = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "c3f_skirmish.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "transfer" not in rerun.stderr  # no progress bar: no training phase ran
+    assert (tmp_path / "table.md").read_text() == table
+
+
+def _arm(final_win: float, untrained_win: float = 0.0) -> dict:
+    evals = [
+        {"episode": 0, "frames": 0.0, "win": untrained_win, "ally_hp_loss": 0.5, "return": 0.0},
+        {"episode": 8, "frames": 500.0, "win": final_win, "ally_hp_loss": 0.4, "return": 1.0},
+    ]
+    return {"evals": evals, "untrained": dict(evals[0]), "pretrain_frames": 100.0}
+
+
+def _check(finals: dict[str, list[float]], untrained: float = 0.0):
+    cfg = recipe.parse_config(
+        [
+            "--seeds",
+            ",".join(str(s) for s in range(3)),
+            "--methods",
+            "C3F,QMIX",
+            "--no-anchor",
+            "--bootstrap-resamples",
+            "500",
+        ]
+    )
+    runs = {
+        (recipe.EASIEST, label, s): _arm(w, untrained)
+        for label, ws in finals.items()
+        for s, w in enumerate(ws)
+    }
+    return cfg, runs, {row["method"]: row for row in recipe.learning_check(cfg, runs)[1]}
+
+
+def test_learning_check_verdicts():
+    # every seed gains 0.5: learned; every seed gains 0.05 (< the margin): not
+    _, _, rows = _check({"C3F": [0.5, 0.5, 0.5], "QMIX": [0.05, 0.05, 0.05]})
+    assert rows["C3F"]["learned"] and not rows["QMIX"]["learned"]
+    assert rows["C3F"]["gain"] == pytest.approx((0.5, 0.5, 0.5))
+    # one seed of three wins: the interval reaches 0, so not learned (the learning check of
+    # docs/skirmish/learning_check_2s3z.md had this case)
+    _, _, rows = _check({"C3F": [0.66, 0.0, 0.0], "QMIX": [0.3, 0.4, 0.5]})
+    assert not rows["C3F"]["learned"] and rows["QMIX"]["learned"]
+    assert rows["C3F"]["gain"][1] == 0.0
+    # the gain is over the untrained network's win rate, not over 0
+    _, _, rows = _check({"C3F": [0.5, 0.5, 0.5], "QMIX": [0.5, 0.5, 0.5]}, untrained=0.45)
+    assert not rows["C3F"]["learned"]
+
+
+def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
+    refs = {recipe.EASIEST: {"random": {"win": 0.0, "ally_hp_loss": 1.0}}}
+    cfg, runs, _ = _check({"C3F": [0.5, 0.6, 0.7], "QMIX": [0.4, 0.5, 0.6]})
+    text = recipe.write_table(cfg, runs, refs, tmp_path)
+    assert "## Comparison after fine-tuning" in text and "failed" not in text
+    # frames before / during fine-tuning, the mean final win rate over seeds, the health lost
+    row = next(line for line in text.splitlines() if line.startswith(f"| {recipe.EASIEST} | C3F |"))
+    assert row.startswith(f"| {recipe.EASIEST} | C3F | 100 | 500 | 0.60 [0.5")
+    assert row.endswith("| 0.40 [0.40, 0.40] |")
+    cfg, runs, _ = _check({"C3F": [0.5, 0.6, 0.7], "QMIX": [0.0, 0.0, 0.0]})
+    text = recipe.write_table(cfg, runs, refs, tmp_path)
+    assert "Learning check failed for QMIX" in text and "## Comparison" not in text
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ["--sequences", "symmetric:9z_vs_9z"],
+            "--sequences 'symmetric:9z_vs_9z': ['symmetric:9z_vs_9z'] unknown",
+        ),
+        (["--methods", "C3F,QTRAN"], "--methods 'C3F,QTRAN': ['QTRAN'] unknown"),
+        (["--seeds", "0,x"], "--seeds '0,x'; expected comma-separated ints >= 0"),
+        (
+            ["--anchor-frames", "900"],
+            "--anchor-frames 900; expected a multiple of the anchor's poll, 800 frames",
+        ),
+        (["--eval-every", "16", "--meta-test-episodes", "24"], "--eval-every 16; expected a divisor"),
+        (["--meta-batch-episodes", "9"], "--meta-batch-episodes 9; expected at most half"),
+        (["--episode-limit", "-1"], "--episode-limit -1; expected an int >= 0"),
+        (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in [0, 1]"),
+    ],
+)
+def test_bad_flags_are_refused_naming_them(args, message, capsys):
+    with pytest.raises(SystemExit):
+        recipe.parse_config(args)
+    assert message in capsys.readouterr().err
+
+
+def test_paper_switch_and_flags_beside_it():
+    cfg = recipe.parse_config(["--paper", "--seeds", "3"])
+    assert cfg.meta_test_episodes == 3000 and cfg.anchor_frames == 280_000 and cfg.seeds == "3"
+    assert recipe.sequence_list(cfg) == list(recipe.SEQUENCES) and len(recipe.SEQUENCES) == 9
+    assert not recipe.parse_config(["--no-anchor"]).anchor
