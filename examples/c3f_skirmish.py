@@ -8,9 +8,9 @@ every seed and method (``--methods``, :data:`METHODS`):
 
 * ``C3F``: DCG meta-trained on the two meta-training settings (one run each), the MAML meta-update,
   then the meta policy fine-tuned on the held-out setting;
-* the baselines ``DCG``, ``QMIX``, ``DICG`` (and ``RODE`` where ``c3f.algorithms`` has it) by
-  sequential transfer: trained on the meta-training settings in turn, then fine-tuned on the
-  held-out setting with the same settings and seed as C3F (``c3f.protocols``);
+* the baselines ``DCG``, ``QMIX``, ``DICG`` and ``RODE`` by sequential transfer: trained on the
+  meta-training settings in turn, then fine-tuned on the held-out setting with the same settings
+  and seed as C3F (``c3f.protocols``);
 * ``anchor`` (``--anchor``, on by default): the TorchRL anchor of issue 12 (``c3f.anchors``: shared
   MultiAgentMLP 2 x 256 Tanh agents, VDNMixer, QMixerLoss TD(0), SoftUpdate 0.005, Adam 5e-4,
   32 battles per poll of 800 frames, 100 gradient steps per poll on 256 transitions of a 100k
@@ -82,7 +82,7 @@ import torch  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from c3f.algorithms import ALGORITHMS, Algorithm, make_algorithm  # noqa: E402
+from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_outcomes, train_anchor  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
@@ -93,13 +93,14 @@ from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
 
-#: Fig. 6's methods by label (RODE joins when ``c3f.algorithms`` has it).
+#: Fig. 6's methods by label. RODE clusters its roles after 50,000 env steps of a run (its
+#: default, RODE's): before, it acts on equal action values, so short budgets leave it there.
 METHODS: dict[str, Method] = {
     "C3F": Method("dcg", "c3f", "maml"),
     "DCG": Method("dcg", "transfer"),
     "QMIX": Method("qmix", "transfer"),
     "DICG": Method("dicg", "transfer"),
-    **({"RODE": Method("rode", "transfer")} if "rode" in ALGORITHMS else {}),
+    "RODE": Method("rode", "transfer"),
 }
 #: The label of the TorchRL anchor in the outputs.
 ANCHOR = "anchor"

@@ -1,7 +1,7 @@
 """The algorithms of c3f, as siblings: a config dataclass and a :class:`Algorithm` each.
 
 :data:`ALGORITHMS` names them; :func:`make_algorithm` builds one from its name and config fields.
-DCG is what C3F meta-learns; QMIX, QTRAN, UPDeT and DICG are the paper's value-based baselines, IQL
+DCG is what C3F meta-learns; QMIX, QTRAN, UPDeT, DICG and RODE are the paper's value-based baselines, IQL
 and VDN the usual anchors. Every one of them runs through the same trainer, meta-learner and protocols.
 """
 
@@ -11,6 +11,7 @@ from c3f.algorithms.dicg import DICG, DICGConfig
 from c3f.algorithms.iql import IQL, IQLConfig
 from c3f.algorithms.qmix import QMIX, QMIXConfig
 from c3f.algorithms.qtran import QTRAN, QTRANConfig
+from c3f.algorithms.rode import RODE, RODEConfig
 from c3f.algorithms.updet import UPDeT, UPDeTConfig
 from c3f.algorithms.vdn import VDN, VDNConfig
 
@@ -21,6 +22,7 @@ __all__ = [
     "IQL",
     "QMIX",
     "QTRAN",
+    "RODE",
     "VDN",
     "UPDeT",
     "Algorithm",
@@ -33,13 +35,16 @@ __all__ = [
     "QLearningConfig",
     "QMIXConfig",
     "QTRANConfig",
+    "RODEConfig",
     "UPDeTConfig",
     "VDNConfig",
     "make_algorithm",
 ]
 
 #: Every algorithm by its name.
-ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN, UPDeT, DICG)}
+ALGORITHMS: dict[str, type[Algorithm]] = {
+    cls.name: cls for cls in (DCG, IQL, VDN, QMIX, QTRAN, UPDeT, DICG, RODE)
+}
 
 
 def make_algorithm(name: str, **config: object) -> Algorithm:
@@ -51,7 +56,7 @@ def make_algorithm(name: str, **config: object) -> Algorithm:
         >>> make_algorithm("ppo")
         Traceback (most recent call last):
         ...
-        ValueError: name='ppo'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran', 'updet', 'dicg']
+        ValueError: name='ppo'; expected one of ['dcg', 'iql', 'vdn', 'qmix', 'qtran', 'updet', 'dicg', 'rode']
     """
     if name not in ALGORITHMS:
         raise ValueError(f"name={name!r}; expected one of {list(ALGORITHMS)}")

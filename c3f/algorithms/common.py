@@ -15,7 +15,7 @@ from whole episodes; :class:`QLearningConfig` holds what they share.
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -128,6 +128,8 @@ class Components:
             state at reset), as a transform to append.
         recurrent_keys: the policy's recurrent-state keys, which the loss recomputes from every
             episode's start: replay stores neither them nor their ``"next"`` copies.
+        on_frames: what the algorithm schedules by env steps besides epsilon, called with the
+            number of new frames after every collection (RODE's role clustering), or None.
     """
 
     policy: TensorDictModuleBase
@@ -136,6 +138,7 @@ class Components:
     exploration: EGreedyModule | None
     env_transforms: Transform
     recurrent_keys: tuple[NestedKey, ...]
+    on_frames: Callable[[int], Any] | None = None
 
     def acting_env(self, env: EnvBase, episode_limit: int) -> EnvBase:
         """``env`` with :attr:`env_transforms` and a ``StepCounter`` truncating episodes at
@@ -175,6 +178,13 @@ class Components:
         if self.exploration is not None:
             self.exploration.step(frames)
 
+    def collected(self, frames: int) -> None:
+        """What a trainer calls after collecting ``frames`` env steps: anneals epsilon and runs
+        :attr:`on_frames`."""
+        self.step_exploration(frames)
+        if self.on_frames is not None:
+            self.on_frames(frames)
+
     @property
     def epsilon(self) -> float:
         """The current epsilon (0.0 without exploration)."""
@@ -200,6 +210,9 @@ class Algorithm(abc.ABC):
     config_class: ClassVar[type[AlgorithmConfig]]
     #: Config fields that shape the parameters: two configs that agree on them load each other's.
     network_fields: ClassVar[tuple[str, ...]]
+    #: Whether :class:`~c3f.meta.PopulationTrainer` can train it (its acting and learning are
+    #: functions of the parameters alone).
+    supports_population: ClassVar[bool] = True
 
     def __init__(self, config: AlgorithmConfig | None = None) -> None:
         if config is None:

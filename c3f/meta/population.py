@@ -136,6 +136,12 @@ class PopulationTrainer:
     ) -> None:
         tasks, factories = task_list(task_or_env_factory)
         check("algorithm", algorithm, isinstance(algorithm, Algorithm), "a c3f.algorithms.Algorithm")
+        if not algorithm.supports_population:
+            raise ValueError(
+                f"algorithm={algorithm.name!r} cannot be trained as a population (its acting or learning "
+                "keeps per-run state beside the parameters); expected an algorithm with "
+                "supports_population, or one SubTaskTrainer per seed"
+            )
         config = TrainerConfig() if config is None else config
         check("config", config, isinstance(config, TrainerConfig), "a TrainerConfig or None")
         seeds_ok = isinstance(seeds, (list, tuple)) and len(seeds) >= 1

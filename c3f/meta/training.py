@@ -696,7 +696,7 @@ class SubTaskTrainer:
                     raise RuntimeError(
                         f"an episode of {max(lengths)} steps exceeds episode_limit={limits[task]}"
                     )
-                parts.step_exploration(int(sum(lengths)))
+                parts.collected(int(sum(lengths)))
                 rows = []
                 for i, length in enumerate(lengths):
                     episode = data[i, :length]

@@ -140,15 +140,24 @@ def test_compatible_and_replace(name_and_batch):
 
 
 # UPDeT steps its transformer through time in Python (its hidden token is recurrent): ~1.4 s per
-# episode here, so its learning test runs with the slow tests.
+# episode here; RODE runs two GRUs, two mixers and its representation model (~57 s for the test,
+# twice the others'). Their learning tests run with the slow tests.
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n == "updet" else n for n in NAMES]
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in ("updet", "rode") else n for n in NAMES]
 )
 def test_learns_one_robot_to_one_target(name):
     # 1x1 with 30-step episodes: every algorithm reduces to a DRQN here, so each must learn it.
     task = make_task("navigation", "1x1").replace_config(max_steps=30)
+    # RODE acts on equal action values until its roles are clustered (after 50,000 env steps by
+    # default): here after 600, into two plain clusters (navigation's 5 actions are not SMAC's; 5
+    # clusters of 5 actions would be 5 one-action roles).
+    extra = (
+        {"role_update_steps": 600, "role_space_rule": "clusters", "n_role_clusters": 2}
+        if name == "rode"
+        else {}
+    )
     algorithm = make_algorithm(
-        name, hidden_size=32, **{**navigation_q_learning_settings(), "eps_anneal_steps": 600}
+        name, hidden_size=32, **{**navigation_q_learning_settings(), "eps_anneal_steps": 600, **extra}
     )
     trainer = navigation_trainer_config(task.config)
     refs = reference_returns(task, episodes=8, seed=12345)

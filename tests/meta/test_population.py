@@ -19,7 +19,8 @@ from c3f.meta.training import episode_collector, make_target_updater, replay_buf
 from c3f.modules import PopulationPolicy
 from c3f.testing import params_equal
 
-NAMES = sorted(ALGORITHMS)
+# RODE keeps per-run state beside its parameters and refuses population training (tested below)
+NAMES = sorted(n for n, cls in ALGORITHMS.items() if cls.supports_population)
 TASK = make_task("navigation", "2x2").replace_config(max_steps=6)
 # grad_clip small enough to bind: the per-member clipping is part of what is compared
 TRAINER = TrainerConfig(
