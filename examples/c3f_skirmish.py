@@ -41,11 +41,12 @@ Outputs, under ``--outdir``:
 * ``table.md``: the learning check, then (if it passes) the final win rate and health lost per
   sequence and method, mean [95 % CI over seeds], with the frames each method trained on before
   and during fine-tuning;
-* ``runs/<config hash>/<sequence>/<algorithm>/seed<s>/``: the meta-learners' checkpoints and CSV
-  logs, and each method's evaluations (``<method>_fig6.json``); ``.../anchor/seed<s>.json``. A
-  rerun with the same settings resumes (finished jobs are read back; a killed run continues from
-  its last checkpoint); adding methods, sequences or seeds reuses what is there. The anchor has no
-  checkpoint: a killed anchor run starts again.
+* ``runs/<hash>/<sequence>/<algorithm>/seed<s>/``: the meta-learners' checkpoints and CSV logs,
+  and each method's evaluations (``<method>_fig6.json``); the anchor's evaluations in
+  ``runs/anchor-<hash>/<sequence>/seed<s>.json`` (each hash over the settings its runs depend
+  on). A rerun with the same settings resumes (finished jobs are read back; a killed run
+  continues from its last checkpoint); adding methods, sequences, seeds or the anchor reuses what
+  is there. The anchor has no checkpoint: a killed anchor run starts again.
 
 The default is a QUICK configuration (``symmetric:2s3z_vs_2s3z``, C3F and QMIX, 2 seeds, 16 battles
 per phase, hidden 16, 8 evaluation battles, a 1,600-frame anchor): a smoke test of the whole
@@ -120,7 +121,7 @@ class Config:
     """Every setting of the recipe; each field is also a ``--flag`` (booleans are switches)."""
 
     sequences: str = EASIEST  # comma-separated "<group>:<held-out setting>" keys, or "all"
-    methods: str = "C3F,QMIX"  # comma-separated labels of METHODS, or "all"
+    methods: str = "C3F,QMIX"  # comma-separated labels of METHODS, "all", or "none" (the anchor alone)
     seeds: str = "0,1"  # comma-separated run seeds
     meta_train_episodes: int = 16  # battles per meta-training setting
     meta_test_episodes: int = 16  # fine-tuning battles on the held-out setting
@@ -205,9 +206,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
         sequences, methods, seeds = sequence_list(cfg), method_list(cfg), seed_list(cfg)
     except ValueError as error:
         parser.error(str(error))
-    if not sequences or not methods or not seeds:
+    if not sequences or not seeds or not (methods or cfg.anchor):
         parser.error(
-            f"--sequences {cfg.sequences!r} --methods {cfg.methods!r} --seeds {cfg.seeds!r}; expected each non-empty"
+            f"--sequences {cfg.sequences!r} --methods {cfg.methods!r} --seeds {cfg.seeds!r} (anchor: "
+            f"{cfg.anchor}); expected sequences, seeds and at least one method or the anchor"
         )
     for name in (
         "meta_train_episodes",
@@ -276,6 +278,8 @@ def sequence_list(cfg: Config) -> list[str]:
 def method_list(cfg: Config) -> list[str]:
     if cfg.methods == "all":
         return list(METHODS)
+    if cfg.methods == "none":  # the anchor alone
+        return []
     labels = list(dict.fromkeys(m.strip() for m in cfg.methods.split(",") if m.strip()))
     unknown = [m for m in labels if m not in METHODS]
     if unknown:
@@ -295,9 +299,18 @@ def seed_list(cfg: Config) -> list[int]:
     return seeds
 
 
+#: The settings the anchor's runs depend on (the rest are the methods').
+ANCHOR_SETTINGS = ("anchor_frames", "anchor_eval_every_frames", "eval_battles", "episode_limit")
+
+
+def _digest(settings: dict) -> str:
+    return hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
+
+
 def run_dir(cfg: Config) -> Path:
-    """``outdir/runs/<hash of the training settings>``: reruns resume, changed settings start afresh
-    (the sequences, methods and seeds run are not training settings: adding some reuses the rest)."""
+    """``outdir/runs/<hash of the methods' training settings>``: reruns resume, changed settings
+    start afresh (the sequences, methods and seeds run are not training settings, nor are the
+    anchor's: adding some reuses the rest)."""
     skip = (
         "sequences",
         "methods",
@@ -307,11 +320,20 @@ def run_dir(cfg: Config) -> Path:
         "checkpoint_every",
         "bootstrap_resamples",
         "paper",
+        "anchor",
+        "anchor_frames",
+        "anchor_eval_every_frames",
     )
-    keep = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
     return (
-        Path(cfg.outdir) / "runs" / hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
+        Path(cfg.outdir)
+        / "runs"
+        / _digest({k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip})
     )
+
+
+def anchor_dir(cfg: Config) -> Path:
+    """``outdir/runs/anchor-<hash of the anchor's settings>``."""
+    return Path(cfg.outdir) / "runs" / f"anchor-{_digest({k: getattr(cfg, k) for k in ANCHOR_SETTINGS})}"
 
 
 def _folder(sequence: str) -> str:
@@ -426,7 +448,7 @@ def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
 
 def run_anchor(cfg: Config, sequence: str, seed: int) -> dict:
     """The TorchRL anchor from scratch on the held-out setting, evaluated on the same battles."""
-    path = run_dir(cfg) / _folder(sequence) / ANCHOR / f"seed{seed}.json"
+    path = anchor_dir(cfg) / _folder(sequence) / f"seed{seed}.json"
     if path.exists():
         return json.loads(path.read_text())
     task = make_sequence(cfg, sequence).test_task

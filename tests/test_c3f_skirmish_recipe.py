@@ -154,6 +154,10 @@ def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
         (["--meta-batch-episodes", "9"], "--meta-batch-episodes 9; expected at most half"),
         (["--episode-limit", "-1"], "--episode-limit -1; expected an int >= 0"),
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in [0, 1]"),
+        (
+            ["--methods", "none", "--no-anchor"],
+            "expected sequences, seeds and at least one method or the anchor",
+        ),
     ],
 )
 def test_bad_flags_are_refused_naming_them(args, message, capsys):
@@ -167,3 +171,16 @@ def test_paper_switch_and_flags_beside_it():
     assert cfg.meta_test_episodes == 3000 and cfg.anchor_frames == 280_000 and cfg.seeds == "3"
     assert recipe.sequence_list(cfg) == list(recipe.SEQUENCES) and len(recipe.SEQUENCES) == 9
     assert not recipe.parse_config(["--no-anchor"]).anchor
+    none = recipe.parse_config(["--methods", "none"])  # the anchor alone
+    assert recipe.method_list(none) == [] and recipe.labels(none) == [recipe.ANCHOR]
+
+
+def test_the_methods_runs_and_the_anchors_are_kept_apart():
+    base = recipe.parse_config([])
+    with_anchor = recipe.parse_config(["--anchor-frames", "2400", "--no-anchor"])
+    other_training = recipe.parse_config(["--hidden-size", "32"])
+    # the anchor's settings leave the methods' runs where they are, and the other way round
+    assert recipe.run_dir(base) == recipe.run_dir(with_anchor) != recipe.run_dir(other_training)
+    assert recipe.anchor_dir(base) != recipe.anchor_dir(with_anchor)
+    assert recipe.anchor_dir(base) == recipe.anchor_dir(other_training)
+    assert recipe.anchor_dir(base) != recipe.anchor_dir(recipe.parse_config(["--eval-battles", "4"]))
