@@ -124,6 +124,9 @@ def _table_but_act(path: Path) -> list[list[str]]:
         return [row[:2] + row[3:] for row in csv.reader(f)]
 
 
+# Starting a local Ray and its workers takes most of a minute on 2 cores: with the slow tests, to
+# keep the default run under 10 minutes (the refusal of a dead --address stays in it).
+@pytest.mark.slow
 def test_the_ray_backend_gives_the_local_table(tmp_path):
     pytest.importorskip("ray")
     # Two algorithms over a population of seeds 0 and 1 and seed 2 alone: four grid jobs on a
