@@ -124,6 +124,12 @@ class PopulationMetaLearner:
                 )
         if progress is not None and not isinstance(progress, bool):
             raise ValueError(f"progress={progress!r}; expected None, True or False")
+        if not getattr(algorithm, "supports_population", True):
+            raise ValueError(
+                f"algorithm={algorithm.name!r} cannot be trained as a population (its acting or learning "
+                "keeps per-run state beside the parameters); expected an algorithm with "
+                "supports_population, or one MetaLearner per seed"
+            )
         self.seeds = [int(s) for s in seeds]
         self.workdir = None if workdir is None else Path(workdir)
         self.progress = progress

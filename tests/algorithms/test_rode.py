@@ -327,3 +327,8 @@ def test_the_roles_travel_with_the_parameters():
 def test_population_training_refuses_rode():
     with pytest.raises(ValueError, match="algorithm='rode' cannot be trained as a population"):
         PopulationTrainer(TASK, rode(), TRAINER, episodes=2, seeds=[0, 1])
+    from c3f.envs import task_sequence
+    from c3f.meta import PopulationMetaLearner
+
+    with pytest.raises(ValueError, match="algorithm='rode' cannot be trained as a population"):
+        PopulationMetaLearner(task_sequence("skirmish", "symmetric:2s3z_vs_2s3z"), rode(), seeds=[0, 1])
