@@ -306,15 +306,7 @@ def method_list(cfg: Config) -> list[str]:
 def make_sequence(cfg: Config, sequence: int):
     """The task sequence, every task's frozen config with ``max_steps`` replaced if asked."""
     seq = task_sequence("navigation", sequence)
-    if cfg.max_steps <= 0:
-        return seq
-
-    def cut(task):
-        return task.replace_config(max_steps=cfg.max_steps)
-
-    return dataclasses.replace(
-        seq, train_tasks=tuple(cut(t) for t in seq.train_tasks), test_task=cut(seq.test_task)
-    )
+    return seq if cfg.max_steps <= 0 else seq.replace_config(max_steps=cfg.max_steps)
 
 
 def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Algorithm:

@@ -87,7 +87,7 @@ from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_outcomes, train_anchor  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
-from c3f.envs.skirmish.policies import attack_nearest, focus_fire, play, random_actions  # noqa: E402
+from c3f.envs.skirmish.policies import scripted_references  # noqa: E402
 from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
 from c3f.evaluation import bootstrap_ci  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
@@ -343,15 +343,7 @@ def _folder(sequence: str) -> str:
 def make_sequence(cfg: Config, sequence: str):
     """The task sequence, every setting's episode limit replaced if asked."""
     seq = task_sequence("skirmish", sequence)
-    if cfg.episode_limit <= 0:
-        return seq
-
-    def cut(task):
-        return task.replace_config(episode_limit=cfg.episode_limit)
-
-    return dataclasses.replace(
-        seq, train_tasks=tuple(cut(t) for t in seq.train_tasks), test_task=cut(seq.test_task)
-    )
+    return seq if cfg.episode_limit <= 0 else seq.replace_config(episode_limit=cfg.episode_limit)
 
 
 # -- the learners and their evaluations -----------------------------------------------------------
@@ -484,17 +476,7 @@ def run_anchor(cfg: Config, sequence: str, seed: int) -> dict:
 def references(cfg: Config, sequence: str) -> dict[str, dict[str, float]]:
     """The scripted policies on the evaluation battles of the held-out setting."""
     scenario = make_sequence(cfg, sequence).test_task.config
-    generator = torch.Generator().manual_seed(0)
-    policies = {
-        "random": lambda core: random_actions(core, generator),
-        "attack-nearest": attack_nearest,
-        "focus fire": focus_fire,
-    }
-    out = {}
-    for name, policy in policies.items():
-        played = play(scenario, policy, battles=cfg.eval_battles, seed=EVAL_SEED)
-        out[name] = {"win": played["win_rate"], "ally_hp_loss": played["ally_hp_loss"]}
-    return out
+    return scripted_references(scenario, battles=cfg.eval_battles, seed=EVAL_SEED)
 
 
 # -- the learning check, the table and the figure -------------------------------------------------

@@ -36,7 +36,7 @@ import torch
 from c3f.algorithms import ALGORITHMS, make_algorithm
 from c3f.console import quiet_third_party_logs
 from c3f.envs import make_task
-from c3f.envs.skirmish.policies import attack_nearest, focus_fire, play, random_actions
+from c3f.envs.skirmish.policies import scripted_references
 from c3f.meta import SubTaskTrainer, greedy_episodes
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config
 
@@ -97,16 +97,8 @@ def run_dir(cfg: Config) -> Path:
 def references(cfg: Config) -> dict[str, float]:
     """The scripted policies' win rates on the evaluation battles."""
     scenario = make_task("skirmish", cfg.task).config
-    g = torch.Generator().manual_seed(0)
-    policies = {
-        "random": lambda core: random_actions(core, g),
-        "attack-nearest": attack_nearest,
-        "focus fire": focus_fire,
-    }
-    return {
-        name: play(scenario, policy, battles=cfg.eval_battles, seed=EVAL_SEED)["win_rate"]
-        for name, policy in policies.items()
-    }
+    refs = scripted_references(scenario, battles=cfg.eval_battles, seed=EVAL_SEED)
+    return {name: ref["win"] for name, ref in refs.items()}
 
 
 def train_and_evaluate(cfg: Config, algorithm_name: str, seed: int, rundir: Path) -> list[dict]:

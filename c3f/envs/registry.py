@@ -88,6 +88,15 @@ class TaskSequence:
     train_tasks: tuple[Task, ...]
     test_task: Task
 
+    def replace_config(self, **changes: Any) -> TaskSequence:
+        """This sequence with fields of every task's config replaced (:meth:`Task.replace_config`),
+        e.g. ``seq.replace_config(max_steps=20)`` for shorter episodes throughout."""
+        return dataclasses.replace(
+            self,
+            train_tasks=tuple(t.replace_config(**changes) for t in self.train_tasks),
+            test_task=self.test_task.replace_config(**changes),
+        )
+
 
 def families() -> list[str]:
     """The names of the registered env families."""

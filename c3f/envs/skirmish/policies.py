@@ -13,6 +13,7 @@ not get) and return one action per allied slot, always one the action mask allow
 :func:`play` runs a policy on battles of a scenario and returns the win rate, the draws and
 time-outs, and the allied health lost; it is how the rules are checked against what these
 policies do in SMAC / smaclite (``tests/envs/test_skirmish_rules.py``).
+:func:`scripted_references` plays the three on fixed battles, the references of a learning curve.
 
 Examples:
     >>> from c3f.envs.skirmish.scenario import SkirmishScenario
@@ -31,7 +32,7 @@ import torch
 from c3f.envs.skirmish.core import N_ACTIONS_NO_ATTACK, SkirmishCore
 from c3f.envs.skirmish.scenario import SkirmishScenario
 
-__all__ = ["attack_nearest", "focus_fire", "play", "random_actions"]
+__all__ = ["attack_nearest", "focus_fire", "play", "random_actions", "scripted_references"]
 
 _STOP = 1
 # (axis, sign) of the moves north, south, east, west: actions 2..5
@@ -127,3 +128,27 @@ def play(
         "ally_hp_loss": float(core.ally_hp_loss.mean()),
         "steps": float(steps.mean()),
     }
+
+
+def scripted_references(
+    scenario: SkirmishScenario, *, battles: int, seed: int
+) -> dict[str, dict[str, float]]:
+    """The win rate and allied health lost of random, attack-nearest and focus fire on the battles
+    seeded ``seed, seed + 1, ...`` (:func:`play`; random actions from a generator seeded 0).
+
+    Examples:
+        >>> refs = scripted_references(SkirmishScenario.from_name("2s3z_vs_2s3z"), battles=2, seed=0)
+        >>> list(refs), sorted(refs["random"])
+        (['random', 'attack-nearest', 'focus fire'], ['ally_hp_loss', 'win'])
+    """
+    generator = torch.Generator().manual_seed(0)
+    policies = {
+        "random": lambda core: random_actions(core, generator),
+        "attack-nearest": attack_nearest,
+        "focus fire": focus_fire,
+    }
+    out = {}
+    for name, policy in policies.items():
+        played = play(scenario, policy, battles=battles, seed=seed)
+        out[name] = {"win": played["win_rate"], "ally_hp_loss": played["ally_hp_loss"]}
+    return out
