@@ -26,10 +26,11 @@ attack-nearest, focus fire).
 
 **The learning check comes first.** On the easiest setting run (``symmetric:2s3z_vs_2s3z`` when
 it is among ``--sequences``, else the first), a method learned when its final win rate minus its
-untrained network's, over seeds, has a 95 % bootstrap interval whose lower end is at least
-:data:`LEARNING_MARGIN`. The comparison table is written only when every method passes; otherwise
-``table.md`` says which did not and gives the learning check alone (the curves are drawn either way,
-for diagnosis).
+untrained network's, over at least :data:`LEARNING_SEEDS` seeds, has a 95 % bootstrap interval
+whose lower end is at least :data:`LEARNING_MARGIN`. The comparison table is written only when
+every method passes; otherwise ``table.md`` says which did not (or that there are too few seeds
+for a verdict) and gives the learning check alone (the curves are drawn either way, for
+diagnosis).
 
 Outputs, under ``--outdir``:
 
@@ -112,6 +113,10 @@ EASIEST = "symmetric:2s3z_vs_2s3z"
 #: A method learned when the lower end of the 95 % interval of (final - untrained) win rate is at
 #: least this: one battle in ten more than its untrained network wins, with confidence over seeds.
 LEARNING_MARGIN = 0.1
+#: ... over at least this many seeds (one seed's interval is its point: no confidence at all).
+LEARNING_SEEDS = 2
+#: The learning check's column: learned, did not, too few seeds.
+VERDICTS = {True: "yes", False: "no", None: "no verdict (one seed)"}
 #: The episode metrics read at every evaluation battle's last step.
 FINAL_KEYS = (("next", "win"), ("next", "ally_hp_loss"))
 
@@ -502,7 +507,8 @@ def learning_check(cfg: Config, runs: dict) -> tuple[str, list[dict]]:
                 "untrained": float(untrained.mean()),
                 "final": bootstrap_ci(final, n_resamples=cfg.bootstrap_resamples),
                 "gain": gain,
-                "learned": bool(gain[1] >= LEARNING_MARGIN),
+                # None: too few seeds for a verdict
+                "learned": bool(gain[1] >= LEARNING_MARGIN) if len(arms) >= LEARNING_SEEDS else None,
             }
         )
     return setting, rows
@@ -526,7 +532,8 @@ def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
         "",
         f"## Learning check on {setting}",
         "",
-        f"Learned: the lower end of the interval of (final - untrained) win rate is >= {LEARNING_MARGIN}.",
+        f"Learned: the lower end of the interval of (final - untrained) win rate is >= {LEARNING_MARGIN}, "
+        f"over at least {LEARNING_SEEDS} seeds.",
         "",
         "| method | untrained win | final win | gain | learned |",
         "|---|---|---|---|---|",
@@ -534,19 +541,24 @@ def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
     for row in check:
         lines.append(
             f"| {row['method']} | {row['untrained']:.2f} | {_ci(row['final'])} | {_ci(row['gain'])} | "
-            f"{'yes' if row['learned'] else 'no'} |"
+            f"{VERDICTS[row['learned']]} |"
         )
     ref = refs[setting]
     lines += [
         "",
         "Scripted on the same battles: " + ", ".join(f"{k} {v['win']:.2f}" for k, v in ref.items()) + ".",
     ]
-    failed = [row["method"] for row in check if not row["learned"]]
+    failed = [row["method"] for row in check if row["learned"] is False]
     lines.append("")
-    if failed:
+    if failed or len(seeds) < LEARNING_SEEDS:
+        why = (
+            f"Learning check failed for {', '.join(failed)}"
+            if failed
+            else f"Fewer than {LEARNING_SEEDS} seeds: no learning verdict"
+        )
         lines.append(
-            f"**Learning check failed for {', '.join(failed)}: the comparison is not reported.** The "
-            "curves of fig6.png and the rows of fig6.csv are there for diagnosis."
+            f"**{why}: the comparison is not reported.** The curves of fig6.png and the rows of "
+            "fig6.csv are there for diagnosis."
         )
     else:
         lines += [

@@ -123,6 +123,17 @@ def test_learning_check_verdicts():
     assert not rows["C3F"]["learned"]
 
 
+def test_one_seed_gives_no_verdict_and_no_comparison(tmp_path):
+    cfg = recipe.parse_config(
+        ["--seeds", "0", "--methods", "C3F", "--no-anchor", "--bootstrap-resamples", "50"]
+    )
+    runs = {(recipe.EASIEST, "C3F", 0): _arm(0.9)}
+    assert recipe.learning_check(cfg, runs)[1][0]["learned"] is None
+    refs = {recipe.EASIEST: {"random": {"win": 0.0, "ally_hp_loss": 1.0}}}
+    text = recipe.write_table(cfg, runs, refs, tmp_path)
+    assert "no verdict (one seed)" in text and "Fewer than 2 seeds" in text and "## Comparison" not in text
+
+
 def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
     refs = {recipe.EASIEST: {"random": {"win": 0.0, "ally_hp_loss": 1.0}}}
     cfg, runs, _ = _check({"C3F": [0.5, 0.6, 0.7], "QMIX": [0.4, 0.5, 0.6]})
