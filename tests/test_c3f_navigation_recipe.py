@@ -38,12 +38,12 @@ TINY = [
 ]
 
 
-def _run(*args: str) -> subprocess.CompletedProcess:
+def _run(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, str(ROOT / "examples" / "c3f_navigation.py"), *args],
         capture_output=True,
         text=True,
-        timeout=180,
+        timeout=timeout,
         cwd=ROOT,
     )
 
@@ -134,7 +134,8 @@ def test_the_ray_backend_gives_the_local_table(tmp_path):
     args = [*TINY, "--seeds", "0,1,2", "--population", "2", "--methods", "C3F,QMIX-transfer"]
     local = _run(*args, "--outdir", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr[-3000:]
-    ray = _run(*args, "--backend", "ray", "--jobs", "2", "--outdir", str(tmp_path / "ray"))
+    # (Ray's start-up on a loaded 2-core machine took more than 180 s once: 69 s alone.)
+    ray = _run(*args, "--backend", "ray", "--jobs", "2", "--outdir", str(tmp_path / "ray"), timeout=600)
     assert ray.returncode == 0, ray.stderr[-3000:]
     assert "4 job(s), 2 at a time (ray backend)" in ray.stdout
     assert _table_but_act(tmp_path / "ray" / "table.csv") == _table_but_act(tmp_path / "local" / "table.csv")
