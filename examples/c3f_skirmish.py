@@ -607,7 +607,7 @@ def write_csv(cfg: Config, runs: dict, outdir: Path) -> None:
 
 def plot_fig6(cfg: Config, runs: dict, refs: dict, path: Path) -> None:
     sequences, seeds = sequence_list(cfg), seed_list(cfg)
-    fig = Figure(figsize=(4 * len(sequences), 6.5))
+    fig = Figure(figsize=(max(6.0, 4.0 * len(sequences)), 6.5))
     FigureCanvasAgg(fig)
     for column, sequence in enumerate(sequences):
         for row, (metric, name) in enumerate((("win", "win rate"), ("ally_hp_loss", "allied hp lost"))):
