@@ -12,6 +12,7 @@ from c3f.modules.maxplus import brute_force_argmax, joint_q, max_plus
 from c3f.modules.mixers import QMixer, QTranJointNetwork, SumMixer
 from c3f.modules.network import DCGValueNetwork
 from c3f.modules.population import PopulationPolicy
+from c3f.modules.rode import ActionModel, RODEAgents, RoleActionValues, RoleSelector
 from c3f.modules.updet import UPDeTAgentNetwork
 
 __all__ = [
@@ -30,7 +31,11 @@ __all__ = [
     "StateValueHead",
     "SumMixer",
     "UPDeTAgentNetwork",
+    "ActionModel",
     "DICGHead",
+    "RODEAgents",
+    "RoleActionValues",
+    "RoleSelector",
     "UtilityHead",
     "brute_force_argmax",
     "edge_mask_from_adjacency",
