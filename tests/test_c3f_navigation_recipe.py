@@ -108,6 +108,9 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
             image.verify()
 
 
+# Two recipe runs, one of them in two worker processes (25-40 s): with the slow tests, to keep the
+# default run under 10 minutes.
+@pytest.mark.slow
 def test_seeds_in_parallel_jobs_give_the_same_table(tmp_path):
     tables = []
     for jobs in ("1", "2"):
