@@ -141,9 +141,14 @@ def test_compatible_and_replace(name_and_batch):
 
 # UPDeT steps its transformer through time in Python (its hidden token is recurrent): ~1.4 s per
 # episode here; RODE runs two GRUs, two mixers and its representation model (~57 s for the test,
-# twice the others'). Their learning tests run with the slow tests.
+# twice the others'). Their learning tests run with the slow tests, and so do IQL's, VDN's,
+# QTRAN's and DICG's (20-30 s each), to keep the default run under 10 minutes: DCG (what C3F
+# meta-learns) and QMIX stay in it.
+DEFAULT_LEARNERS = ("dcg", "qmix")
+
+
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in ("updet", "rode") else n for n in NAMES]
+    "name", [n if n in DEFAULT_LEARNERS else pytest.param(n, marks=pytest.mark.slow) for n in NAMES]
 )
 def test_learns_one_robot_to_one_target(name):
     # 1x1 with 30-step episodes: every algorithm reduces to a DRQN here, so each must learn it.
