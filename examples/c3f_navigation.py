@@ -67,7 +67,6 @@ Run:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import hashlib
@@ -102,6 +101,7 @@ from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, PopulationMetaLearner, TrainerConfig  # noqa: E402
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
 from c3f.protocols import Method, ProtocolResult  # noqa: E402
+from c3f.recipes import parse_recipe_config, require, require_multiples  # noqa: E402
 from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested  # noqa: E402
 
 #: Every method by its label (the table's rows, the figures' legends).
@@ -203,16 +203,7 @@ PAPER = dict(
 
 
 def parse_config(argv: list[str] | None = None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(Config):
-        flag = f"--{field.name.replace('_', '-')}"
-        if isinstance(field.default, bool):
-            parser.add_argument(flag, action="store_true", default=argparse.SUPPRESS)
-        else:
-            parser.add_argument(flag, type=type(field.default), default=argparse.SUPPRESS)
-    given = vars(parser.parse_args(argv))  # only the flags on the command line
-    base = Config(**PAPER, paper=True) if given.get("paper") else Config()
-    cfg = dataclasses.replace(base, **given)
+    parser, cfg = parse_recipe_config(Config, PAPER, argv, description=__doc__.split("\n")[0])
     try:
         sequences = sequence_list(cfg)
     except ValueError:
@@ -224,7 +215,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
         parser.error(
             f"--methods {cfg.methods!r}; expected 'all', 'table1' or comma-separated labels of {list(METHODS)}"
         )
-    for name in (
+    require(
+        parser,
+        cfg,
+        "positive_int",
         "jobs",
         "population",
         "workers",
@@ -243,26 +237,19 @@ def parse_config(argv: list[str] | None = None) -> Config:
         "updates_per_episode",
         "eps_anneal_steps",
         "fine_tune_eps_anneal_steps",
-    ):
-        if getattr(cfg, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
+    )
     if cfg.max_steps < 0:
         parser.error(f"--max-steps {cfg.max_steps}; expected an int >= 0 (0: the tasks' own episode length)")
-    for name in ("alpha", "beta_utility", "beta_payoff"):
-        if not (math.isfinite(getattr(cfg, name)) and getattr(cfg, name) >= 0):
-            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a finite float >= 0")
+    require(parser, cfg, "nonnegative_real", "alpha", "beta_utility", "beta_payoff")
     try:
         seeds = seed_list(cfg)
     except ValueError:
         parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
     if not seeds or min(seeds) < 0:
         parser.error(f"--seeds {cfg.seeds!r}; expected comma-separated ints >= 0, e.g. 0,1,2")
-    for name in ("meta_train_episodes", "meta_test_episodes", "eval_every"):
-        if getattr(cfg, name) % cfg.episodes_per_poll:
-            parser.error(
-                f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
-                f"--episodes-per-poll {cfg.episodes_per_poll}"
-            )
+    require_multiples(
+        parser, cfg, "episodes_per_poll", "meta_train_episodes", "meta_test_episodes", "eval_every"
+    )
     if cfg.population > 1 and (cfg.workers > 1 or cfg.wandb):
         flag = "--workers" if cfg.workers > 1 else "--wandb"
         parser.error(
@@ -273,8 +260,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
         parser.error(f"--backend {cfg.backend!r}; expected one of {list(BACKENDS)}")
     if cfg.address and cfg.backend != "ray":
         parser.error(f"--address {cfg.address!r} is for --backend ray; expected --backend ray with it")
-    if not 0 <= cfg.fine_tune_eps_start <= 1:  # (False for NaN too)
-        parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
+    require(parser, cfg, "unit_interval", "fine_tune_eps_start")
     # MAML and FOMAML draw support + query batches of distinct episodes from each run's replay
     gradient_modes = [m for m in method_list(cfg) if m in METHODS and METHODS[m].mode in ("maml", "fomaml")]
     if gradient_modes and 2 * cfg.meta_batch_episodes > cfg.meta_train_episodes:

@@ -66,12 +66,10 @@ Run:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import hashlib
 import json
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +93,7 @@ from c3f.evaluation import bootstrap_ci  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
+from c3f.recipes import parse_recipe_config, require, require_multiples  # noqa: E402
 
 #: Fig. 6's methods by label. RODE clusters its roles after 50,000 env steps of a run (its
 #: default, RODE's): before, it acts on equal action values, so short budgets leave it there.
@@ -196,18 +195,7 @@ ANCHOR_CONFIG = VDNAnchorConfig(
 
 
 def parse_config(argv: list[str] | None = None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(Config):
-        flag = f"--{field.name.replace('_', '-')}"
-        if field.type == "bool" and field.default:
-            parser.add_argument(f"--no-{field.name.replace('_', '-')}", dest=field.name, action="store_false")
-        elif field.type == "bool":
-            parser.add_argument(flag, action="store_true")
-        else:
-            parser.add_argument(flag, type=type(field.default), default=None)
-    args = vars(parser.parse_args(argv))
-    base = {**dataclasses.asdict(Config()), **(PAPER if args["paper"] else {})}
-    cfg = Config(**{k: (base[k] if v is None else v) for k, v in args.items()})
+    parser, cfg = parse_recipe_config(Config, PAPER, argv, description=__doc__.split("\n")[0])
     try:
         sequences, methods, seeds = sequence_list(cfg), method_list(cfg), seed_list(cfg)
     except ValueError as error:
@@ -217,7 +205,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
             f"--sequences {cfg.sequences!r} --methods {cfg.methods!r} --seeds {cfg.seeds!r} (anchor: "
             f"{cfg.anchor}); expected sequences, seeds and at least one method or the anchor"
         )
-    for name in (
+    require(
+        parser,
+        cfg,
+        "positive_int",
         "meta_train_episodes",
         "meta_test_episodes",
         "eval_every",
@@ -235,17 +226,12 @@ def parse_config(argv: list[str] | None = None) -> Config:
         "checkpoint_every",
         "bootstrap_resamples",
         "threads",
-    ):
-        if getattr(cfg, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
+    )
     if cfg.episode_limit < 0:
         parser.error(f"--episode-limit {cfg.episode_limit}; expected an int >= 0 (0: the settings' own)")
-    for name in ("meta_train_episodes", "meta_test_episodes", "eval_every"):
-        if getattr(cfg, name) % cfg.episodes_per_poll:
-            parser.error(
-                f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a multiple of "
-                f"--episodes-per-poll {cfg.episodes_per_poll}"
-            )
+    require_multiples(
+        parser, cfg, "episodes_per_poll", "meta_train_episodes", "meta_test_episodes", "eval_every"
+    )
     if cfg.meta_test_episodes % cfg.eval_every:
         parser.error(
             f"--eval-every {cfg.eval_every}; expected a divisor of --meta-test-episodes {cfg.meta_test_episodes}"
@@ -261,11 +247,8 @@ def parse_config(argv: list[str] | None = None) -> Config:
             f"--meta-batch-episodes {cfg.meta_batch_episodes}; expected at most half of "
             f"--meta-train-episodes {cfg.meta_train_episodes} (C3F's support + query batches of distinct battles)"
         )
-    if not 0 <= cfg.fine_tune_eps_start <= 1:  # (False for NaN too)
-        parser.error(f"--fine-tune-eps-start {cfg.fine_tune_eps_start}; expected a float in [0, 1]")
-    for name in ("alpha", "beta_utility", "beta_payoff"):
-        if not (math.isfinite(getattr(cfg, name)) and getattr(cfg, name) >= 0):
-            parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected a finite float >= 0")
+    require(parser, cfg, "unit_interval", "fine_tune_eps_start")
+    require(parser, cfg, "nonnegative_real", "alpha", "beta_utility", "beta_payoff")
     return cfg
 
 

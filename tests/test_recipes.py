@@ -1,0 +1,77 @@
+"""The recipes' command line (`c3f.recipes`): flags from the Config dataclass, the paper preset
+under the given flags, and refusals that name the flag, its value and what was expected."""
+
+import dataclasses
+
+import pytest
+
+from c3f.recipes import parse_recipe_config, require, require_multiples
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    episodes: int = 30
+    episodes_per_poll: int = 10
+    alpha: float = 0.1
+    name: str = "a"
+    anchor: bool = True
+    wandb: bool = False
+    paper: bool = False
+
+
+PAPER = dict(episodes=200, alpha=0.5)
+
+
+def test_defaults_paper_preset_and_flags_over_it():
+    assert parse_recipe_config(Config, PAPER, [])[1] == Config()
+    assert parse_recipe_config(Config, PAPER, ["--paper"])[1] == Config(episodes=200, alpha=0.5, paper=True)
+    # a flag given with --paper overrides the preset, wherever it stands
+    cfg = parse_recipe_config(Config, PAPER, ["--episodes", "40", "--paper", "--name", "b"])[1]
+    assert cfg == Config(episodes=40, alpha=0.5, name="b", paper=True)
+    cfg = parse_recipe_config(Config, PAPER, ["--no-anchor", "--wandb"])[1]
+    assert (cfg.anchor, cfg.wandb) == (False, True)
+
+
+def test_a_flag_of_the_wrong_type_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        parse_recipe_config(Config, PAPER, ["--episodes", "x"])
+    assert "--episodes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a True bool has only its --no- flag
+        parse_recipe_config(Config, PAPER, ["--anchor"])
+
+
+@pytest.mark.parametrize(
+    "argv, kind, names, message",
+    [
+        (
+            ["--episodes", "0"],
+            "positive_int",
+            ("episodes_per_poll", "episodes"),
+            "--episodes 0; expected an int >= 1",
+        ),
+        (["--alpha", "-0.5"], "nonnegative_real", ("alpha",), "--alpha -0.5; expected a finite float >= 0"),
+        (["--alpha", "nan"], "nonnegative_real", ("alpha",), "--alpha nan; expected a finite float >= 0"),
+        (["--alpha", "1.5"], "unit_interval", ("alpha",), "--alpha 1.5; expected a float in [0, 1]"),
+    ],
+)
+def test_require_names_the_flag_its_value_and_what_was_expected(argv, kind, names, message, capsys):
+    parser, cfg = parse_recipe_config(Config, PAPER, argv)
+    with pytest.raises(SystemExit):
+        require(parser, cfg, kind, *names)
+    assert message in capsys.readouterr().err
+
+
+def test_require_passes_good_values():
+    parser, cfg = parse_recipe_config(Config, PAPER, ["--episodes", "1", "--alpha", "0"])
+    require(parser, cfg, "positive_int", "episodes", "episodes_per_poll")
+    require(parser, cfg, "nonnegative_real", "alpha")
+    require(parser, cfg, "unit_interval", "alpha")
+
+
+def test_require_multiples(capsys):
+    parser, cfg = parse_recipe_config(Config, PAPER, ["--episodes", "40"])
+    require_multiples(parser, cfg, "episodes_per_poll", "episodes")
+    parser, cfg = parse_recipe_config(Config, PAPER, ["--episodes", "45"])
+    with pytest.raises(SystemExit):
+        require_multiples(parser, cfg, "episodes_per_poll", "episodes")
+    assert "--episodes 45; expected a multiple of --episodes-per-poll 10" in capsys.readouterr().err
