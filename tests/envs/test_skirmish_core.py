@@ -59,7 +59,9 @@ def attacks_on_one_target(hp, shield, armor, attackers):
     target = torch.full((1, k + 1), k)
     dmg = torch.tensor([[d for d, _ in attackers] + [0.0]])
     n_hits = torch.tensor([[1.0] * k + [0.0], [float(h >= 2) for _, h in attackers] + [0.0]])
-    new_hp, new_sh, by = resolve_attacks(hp_t, sh_t, armor_t, target, dmg, n_hits)
+    # resolve_attacks takes units first: [U, B], armor [U, 1], hits [H, U, 1]
+    new_hp, new_sh, by = resolve_attacks(hp_t.T, sh_t.T, armor_t[:, None], target.T, dmg.T, n_hits[..., None])
+    new_hp, new_sh, by = new_hp.T, new_sh.T, by.T
     assert new_hp[0, :k].tolist() == [100.0] * k, "attackers must be untouched"
     return new_hp[0, k].item(), new_sh[0, k].item(), by[0].tolist()
 

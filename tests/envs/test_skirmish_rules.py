@@ -61,7 +61,7 @@ def test_enemy_targets_follow_smaclites_attack_move(name):
         # attack-nearest half of the time, so that orders from far away (up to range 6) happen
         actions = attack_nearest(core) if bool(torch.rand((), generator=g) < 0.5) else random_actions(core, g)
         before = core.target.numpy().copy()
-        dist = core._dist.numpy().copy()
+        dist = core._dist.permute(2, 0, 1).numpy().copy()  # the core keeps them units first
         orders = np.where(actions.numpy() >= ATTACK_0, actions.numpy() - ATTACK_0, -1)
         running = ~core.done.numpy()
         core.step(actions)
@@ -197,12 +197,13 @@ def test_scripted_policies_on_2s3z_and_1s4z(name, policy):
 
 
 @pytest.mark.slow
-def test_the_compiled_step_plays_the_eager_rules():
-    """``compile=True`` (one graph per step, ~1 min to compile): the same battles as the eager
-    core, step by step from the same state, to float tolerance (the compiler reorders arithmetic)."""
+@pytest.mark.parametrize("batch_size", [8, 300])  # one graph per step / one per tick (B > 256)
+def test_the_compiled_step_plays_the_eager_rules(batch_size):
+    """``compile=True`` (up to ~2 min to compile): the same battles as the eager core, step by
+    step from the same state, to float tolerance (the compiler reorders arithmetic)."""
     scenario = SkirmishScenario.from_name("1s4z_vs_2s3z")
-    eager = SkirmishCore(scenario, batch_size=8, seed=4)
-    compiled = SkirmishCore(scenario, batch_size=8, seed=4, compile=True)
+    eager = SkirmishCore(scenario, batch_size=batch_size, seed=4)
+    compiled = SkirmishCore(scenario, batch_size=batch_size, seed=4, compile=True)
     g = torch.Generator().manual_seed(0)
     for _ in range(60):
         actions = (

@@ -7,7 +7,10 @@ enemy slots. ``N``/``M`` default to the scenario's team sizes; larger ``max_alli
 the teams with *absent* slots (never alive, never observed, never attackable), so that scenarios
 with different team sizes share one observation/state/action layout. All state is batched
 (``pos [B, U, 2]``, ``hp [B, U]``, ...) and every step is a fixed sequence of tensor operations
-over all battles and units (no per-unit Python loop), so the core runs unchanged on CUDA.
+over all battles and units (no per-unit Python loop), so the core runs unchanged on CUDA. The
+ticks and the observations are computed units first (``[U, B]``, ``[U, U, B]``: the battles are
+the contiguous dim, so elementwise ops and reductions over units vectorise over battles; with
+``U = 10`` innermost they do not), and the results turned batch-first.
 
 **Time.** One step is SMAC's 8 game loops, :data:`~c3f.envs.skirmish.units.STEP_SECONDS` = 0.357 s
 (22.4 loops/s), integrated in ``scenario.substeps`` equal ticks of ``dt`` (default 8: one tick per
@@ -66,6 +69,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from types import SimpleNamespace
 
 import torch
 
@@ -106,6 +110,8 @@ _ARRIVAL_RADIUS = 2.0
 _FINE_SUBSTEPS = 4
 #: How readily a unit attacking in reach yields in a collision, relative to 1 for everybody else.
 _HOLD_GIVE = 0.05
+#: ``compile=True`` compiles the whole step up to this many battles, else each tick (see __init__).
+_COMPILE_WHOLE_STEP_UP_TO = 256
 
 
 def resolve_attacks(
@@ -122,36 +128,39 @@ def resolve_attacks(
     Per hit, the shield absorbs damage first (ignoring armor); what gets through, minus the
     target's armor but at least :data:`~c3f.envs.skirmish.units.MIN_HIT_DAMAGE`, hits the hit points.
 
+    Units first, as the core's ticks run: ``[U, B]`` tensors, unit ``u`` of battle ``b`` at ``[u, b]``.
+
     Args:
-        hp: ``[B, U]`` hit points of every unit.
-        shield: ``[B, U]`` shield points.
-        armor: ``[U]`` armor.
-        target: int ``[B, U]``, the unit each attacker hits (ignored where ``hit_damage`` is 0).
-        hit_damage: ``[B, U]`` damage of one hit of each attacker (0: does not attack).
-        n_hits: ``[H, U]`` float, 1 where attacker ``u`` deals hit ``h`` (e.g. two rows for the
+        hp: ``[U, B]`` hit points of every unit.
+        shield: ``[U, B]`` shield points.
+        armor: ``[U, 1]`` armor.
+        target: int ``[U, B]``, the unit each attacker hits (ignored where ``hit_damage`` is 0).
+        hit_damage: ``[U, B]`` damage of one hit of each attacker (0: does not attack).
+        n_hits: ``[H, U, 1]`` float, 1 where attacker ``u`` deals hit ``h`` (e.g. two rows for the
             zealot's double strike).
-        earlier: optional precomputed bool ``[U, U]``, ``earlier[i, k] = k < i``.
+        earlier: optional precomputed bool ``[U, U, 1]``, ``earlier[i, k] = k < i``.
 
     Returns:
-        ``(hp, shield, last_attacker)``: ``hp`` floored at 0; ``last_attacker`` int ``[B, U]`` is the
+        ``(hp, shield, last_attacker)``: ``hp`` floored at 0; ``last_attacker`` int ``[U, B]`` is the
         highest-indexed unit that hit each unit, -1 for none.
 
     Examples:
         >>> import torch
         >>> hp, sh, by = resolve_attacks(  # unit 1 (80 hp, 5 shield) takes two 18-damage hits from unit 0
-        ...     torch.tensor([[80.0, 80.0]]), torch.tensor([[80.0, 5.0]]), torch.tensor([1.0, 1.0]),
-        ...     torch.tensor([[1, 0]]), torch.tensor([[18.0, 0.0]]), torch.tensor([[1.0, 1.0], [1.0, 0.0]]))
-        >>> hp.tolist(), sh.tolist(), by.tolist()  # 5 to the shield, 13 - 1, then 18 - 1 to the hit points
+        ...     torch.tensor([[80.0], [80.0]]), torch.tensor([[80.0], [5.0]]), torch.tensor([[1.0], [1.0]]),
+        ...     torch.tensor([[1], [0]]), torch.tensor([[18.0], [0.0]]),
+        ...     torch.tensor([[[1.0], [1.0]], [[1.0], [0.0]]]))
+        >>> hp.T.tolist(), sh.T.tolist(), by.T.tolist()  # 5 to the shield, 13 - 1, then 18 - 1 to the hit points
         ([[80.0, 51.0]], [[80.0, 0.0]], [[-1, 0]])
     """
-    u = hp.shape[-1]
+    u = hp.shape[0]
     if earlier is None:
-        earlier = torch.ones(u, u, dtype=torch.bool, device=hp.device).tril(-1)
+        earlier = torch.ones(u, u, dtype=torch.bool, device=hp.device).tril(-1).unsqueeze(-1)
     total = hit_damage * n_hits.sum(0)  # all hits of each attacker
-    # Raw damage of the earlier attackers (lower slots) on the same target this tick.
-    same = (target.unsqueeze(-1) == target.unsqueeze(-2)) & earlier
-    prior = (same * total.unsqueeze(-2)).sum(-1)  # (a multiply: torch.where is slow on big CPU tensors)
-    shield_t, armor_t = shield.gather(-1, target), armor[target]
+    # Raw damage of the earlier attackers (lower slots) on the same target this tick: [i, k, B].
+    same = (target.unsqueeze(1) == target.unsqueeze(0)) & earlier
+    prior = (same * total.unsqueeze(0)).sum(1)  # (a multiply: torch.where is slow on big CPU tensors)
+    shield_t, armor_t = shield.gather(0, target), armor.squeeze(-1)[target]
     to_shield = torch.zeros_like(hp)
     to_hp = torch.zeros_like(hp)
     for hit in n_hits:  # the (at most 2) hits of an attack, in order
@@ -164,11 +173,11 @@ def resolve_attacks(
         to_shield = to_shield + absorbed
         prior = prior + dmg
     zeros = torch.zeros_like(hp)
-    hp = (hp - zeros.scatter_add(-1, target, to_hp)).clamp(min=0.0)
-    shield = shield - zeros.scatter_add(-1, target, to_shield)
-    ids = torch.arange(u, device=hp.device).expand_as(target)
+    hp = (hp - zeros.scatter_add(0, target, to_hp)).clamp(min=0.0)
+    shield = shield - zeros.scatter_add(0, target, to_shield)
+    ids = torch.arange(u, device=hp.device).unsqueeze(-1).expand_as(target)
     by = torch.full_like(target, -1).scatter_reduce(
-        -1, target, torch.where(total > 0, ids, -1), reduce="amax", include_self=True
+        0, target, torch.where(total > 0, ids, -1), reduce="amax", include_self=True
     )
     return hp, shield, by
 
@@ -209,6 +218,12 @@ def spawn_grid(
     return points
 
 
+def _norm(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The length of ``(x, y)``, as ``torch.linalg.vector_norm`` rounds it (``sqrt`` and ``hypot``
+    round differently in the last bit, and one bit can decide a whole battle)."""
+    return torch.linalg.vector_norm(torch.stack([x, y], -1), dim=-1)
+
+
 def _int_at_least(value, arg: str, minimum: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{arg}={value!r}; expected an int >= {minimum}")
@@ -243,12 +258,13 @@ class SkirmishCore:
         max_enemies: enemy slots ``M`` (default: ``scenario.n_enemies``).
         device: torch device of all tensors.
         seed: seed of battle 0's generator (battle ``b`` uses ``seed + b``).
-        compile: advance the battles with one ``torch.compile``-d graph per step (the orders, all
-            ticks, the reward and the new observations; the action check stays eager). The same
-            rules, each step a few fused kernels instead of hundreds of small ops: several times
-            the steps per second at small batches, after about a minute of compilation on first
-            use (per process and batch size). Float results may differ from the eager path in
-            the last bits (the compiler reorders arithmetic).
+        compile: advance the battles through ``torch.compile``: up to 256 battles one graph per
+            step (the orders, all ticks, the reward and the new observations; the action check
+            stays eager), above that one graph per tick. The same rules, in a few fused kernels
+            instead of hundreds of small ops: several times the steps per second, after 10 s
+            (per tick) to 2 min (whole step) of compilation on first use (per process and batch
+            size). Float results may differ from the eager path in the last bits (the compiler
+            reorders arithmetic).
 
     Examples:
         >>> from c3f.envs.skirmish.scenario import SkirmishScenario
@@ -309,8 +325,15 @@ class SkirmishCore:
         self._build_constants()
         self._allocate()
         if compile:
-            # fullgraph: a graph break would silently fall back to many small eager ops
-            self._advance = torch.compile(self._advance, dynamic=False, fullgraph=True)
+            # fullgraph: a graph break would silently fall back to many small eager ops. Small
+            # batches compile the whole step (one graph: the launch costs of small ops are what a
+            # small batch pays for); large ones each tick alone, with the rest eager: inductor
+            # fuses a whole step's ticks into one slow kernel at large B (2s3z, one thread:
+            # whole step 47k / 24k env-steps/s at B = 256 / 1024, tick by tick 35k / 74k).
+            if self.batch_size <= _COMPILE_WHOLE_STEP_UP_TO:
+                self._advance = torch.compile(self._advance, dynamic=False, fullgraph=True)
+            else:
+                self._tick = torch.compile(self._tick, dynamic=False, fullgraph=True)
         self.seed(seed)
         self.reset()
         # Seed again, so that the first explicit reset draws what this initial one drew (as the
@@ -382,6 +405,36 @@ class SkirmishCore:
         self._probe_dirs = const(_MOVE_DIRS) * (MOVE_AMOUNT / 2)  # SMAC probes half the move amount
         self._attack_point = const(s.attack_point if s.attack_point is not None else s.ally_spawn)
         self._spawn = self._formation()
+        # The ticks run units first ([U, B] tensors: the battles are the contiguous dim, so every
+        # elementwise op and every reduction over units vectorises over battles), with these
+        # per-unit constants as columns.
+        self._col = SimpleNamespace(
+            reach=self._reach[:, None],
+            armor=self._armor[:, None],
+            hit_slots=self._hit_slots[..., None],
+            earlier=self._earlier[..., None],
+            cd_max=self._cd_max[:, None],
+            sh_max=self._sh_max[:, None],
+            enemy_slots=self._enemy_slots[:, None, None],
+            scan_a=self._scan_a[None, :, None],
+            ordered_rank=self._ordered_rank[None, :, None],
+            is_enemy=self._is_enemy[:, None],
+            step_len=self._step_len[:, None],
+            arrival=self._arrival[:, None],
+            rsum=self._rsum[..., None],
+            tie=self._tie[..., None],
+            lo_x=self._lo[:, :1],
+            lo_y=self._lo[:, 1:],
+            hi_x=self._hi[:, :1],
+            hi_y=self._hi[:, 1:],
+            inv_hp_max=self._inv_hp_max[:, None],
+            inv_sh_max=self._inv_sh_max[:, None],
+            probe_x=self._probe_dirs[:, :1],  # [4, 1]
+            probe_y=self._probe_dirs[:, 1:],
+            onehot=self._onehot[..., None],  # [U, T, 1]
+            cd_state=self._cd_state[:, None],
+            offdiag=self._offdiag[..., None],
+        )
         team_max = self._hp_max + self._sh_max
         self._ally_total = team_max[:n].sum()
         self._enemy_total = team_max[n:].sum()
@@ -496,7 +549,8 @@ class SkirmishCore:
             )
             pos = pos + (2 * noise - 1) * self.scenario.spawn_noise
         # Settle the jittered formations so that nobody starts overlapping.
-        pos, _ = self._separate(pos, self._present.expand(k, -1).float(), 8)
+        x, y, _ = self._separate(pos[..., 0].T, pos[..., 1].T, self._present.expand(k, -1).float().T, 8)
+        pos = torch.stack([x.T, y.T], -1)
         self.pos[idx] = pos
         self.hp[idx] = self._hp_max
         self.shield[idx] = self._sh_max
@@ -548,9 +602,7 @@ class SkirmishCore:
         prev_alive = self.hp > 0
         prev_health = self.hp + self.shield
         self._apply_orders(actions, active)
-        self.fired_at.fill_(-1)
-        for _ in range(self.scenario.substeps):
-            self._tick(active_u)
+        self._run_ticks(active)
 
         alive = self.hp > 0
         # SMAC's reward_battle: the drop in (hp + shield) of units alive at the start of the step
@@ -628,196 +680,234 @@ class SkirmishCore:
         self.move_goal[:, :n] = self.pos[:, :n] + self._action_dirs[actions]
         self.target[:, :n] = torch.where(is_attack, actions - N_ACTIONS_NO_ATTACK + n, -1)
 
-    def _tick(self, active_u: torch.Tensor) -> None:
-        n, dt = self.n_allies, self.dt
-        pos, hp = self.pos, self.hp
-        # Distances at the start of the tick: those of the last tick's move, before its collision
-        # push (exact at the first tick of a step), so every tick computes one pairwise matrix.
-        dist = self._dist
+    def _run_ticks(self, active: torch.Tensor) -> None:
+        """The step's ``substeps`` ticks, on the battle state turned units first (``[U, B]``)."""
+        tick = {
+            "x": self.pos[..., 0].T,
+            "y": self.pos[..., 1].T,
+            "hp": self.hp.T,
+            "shield": self.shield.T,
+            "cooldown": self.cooldown.T,
+            "since_damage": self.since_damage.T,
+            "target": self.target.T,
+            "fired_at": torch.full_like(self.target.T, -1),
+            # Distances at the start of the tick: those of the last tick's move, before its collision
+            # push (exact at the first tick of a step), so every tick computes one pairwise matrix.
+            "dist": self._dist,  # [i, j, B]
+        }
+        tick = {k: v.contiguous() for k, v in tick.items()}
+        moving, goal_x, goal_y = self.moving.T, self.move_goal[..., 0].T, self.move_goal[..., 1].T
+        active = active.unsqueeze(0)  # [1, B]
+        for _ in range(self.scenario.substeps):
+            self._tick(tick, active, moving, goal_x, goal_y)
+        self.pos = torch.stack([tick["x"].T, tick["y"].T], -1)
+        for name in ("hp", "shield", "cooldown", "since_damage", "target", "fired_at"):
+            setattr(self, name, tick[name].T.contiguous())
+
+    def _tick(
+        self,
+        tick: dict[str, torch.Tensor],
+        active: torch.Tensor,
+        moving: torch.Tensor,
+        goal_x: torch.Tensor,
+        goal_y: torch.Tensor,
+    ) -> None:
+        """One tick of the rules (see the module docstring), on the units-first state ``tick``
+        (``[U, B]``, ``dist [U, U, B]``), updated in place of its entries."""
+        n, dt, col = self.n_allies, self.dt, self._col
+        x, y, hp, dist = tick["x"], tick["y"], tick["hp"], tick["dist"]
 
         # --- 1. attacks on the current targets (this step's orders, the AI's last choice; both
         # only ever name live units of live attackers, see 3.), by units of battles still running
-        target = self.target
+        target = tick["target"]
         tc = target.clamp(min=0)
-        reach = self._reach + self._radius[tc]
-        in_reach = (target >= 0) & (dist.gather(-1, tc.unsqueeze(-1)).squeeze(-1) <= reach)
-        fire = in_reach & (self.cooldown < dt) & active_u  # the weapon gets ready during this tick
+        reach = col.reach + self._radius[tc]
+        in_reach = (target >= 0) & (dist.gather(1, tc.unsqueeze(1)).squeeze(1) <= reach)
+        fire = in_reach & (tick["cooldown"] < dt) & active  # the weapon gets ready during this tick
         # On CPU a tick in which nobody fires (most ticks of a small batch) skips the hit
         # resolution (see __init__ for where it always runs).
         if self._skip_idle_ticks and not bool(fire.any()):
-            shield, damaged = self.shield, torch.zeros_like(fire)
+            shield, damaged = tick["shield"], torch.zeros_like(fire)
         else:
-            hit_damage = torch.where(fire, self._damage + self._bonus * self._armored[tc], 0.0)
+            hit_damage = torch.where(
+                fire, self._damage[:, None] + self._bonus[:, None] * self._armored[tc], 0.0
+            )
             hp, shield, _ = resolve_attacks(
-                hp, self.shield, self._armor, tc, hit_damage, self._hit_slots, self._earlier
+                hp, tick["shield"], col.armor, tc, hit_damage, col.hit_slots, col.earlier
             )
             # Every hit lowers the shield or the hit points (by at least MIN_HIT_DAMAGE). (Not
             # resolve_attacks' last attacker: inside the compiled graph its scatter_reduce "amax"
-            # came out wrong, -1 for a unit that was hit, on torch 2.13 CPU.)
-            damaged = (hp < self.hp) | (shield < self.shield)
-            self.fired_at = torch.where(fire, target, self.fired_at)
+            # came out wrong, -1 for a unit that had been hit, on torch 2.13 CPU.)
+            damaged = (hp < tick["hp"]) | (shield < tick["shield"])
+            tick["fired_at"] = torch.where(fire, target, tick["fired_at"])
         # The fire time is the moment the weapon got ready (or the tick start): the remainder of the
         # tick counts toward the next cooldown, so the attack rate is exact at any tick length.
-        self.cooldown = (self.cooldown + self._cd_max * fire - dt).clamp(min=0.0)  # (stays >= 0)
+        tick["cooldown"] = (tick["cooldown"] + col.cd_max * fire - dt).clamp(min=0.0)  # (stays >= 0)
 
         # --- 2. shields: regeneration over the part of this tick after 10 s without damage
-        since = self.since_damage * ~damaged + dt
-        self.since_damage = since
-        regen = (since - SHIELD_REGEN_DELAY).clamp(min=0.0, max=dt) * (SHIELD_REGEN_RATE * active_u)
+        since = tick["since_damage"] * ~damaged + dt
+        tick["since_damage"] = since
+        regen = (since - SHIELD_REGEN_DELAY).clamp(min=0.0, max=dt) * (SHIELD_REGEN_RATE * active)
         alive = hp > 0
-        self.hp = hp
-        self.shield = torch.minimum(shield + regen, self._sh_max) * alive
-        act = alive & active_u
+        tick["hp"] = hp
+        tick["shield"] = torch.minimum(shield + regen, col.sh_max) * alive
+        act = alive & active
 
         # --- 3. targets, right after the deaths of this tick. Allies: the attack order lapses when
         # its target dies. Enemies (the built-in AI): keep, else acquire, else attack-move.
-        alive_a = alive[:, :n]
-        tgt_a = target[:, :n]
-        tgt_a = torch.where(alive.gather(-1, tgt_a.clamp(min=0)) & (tgt_a >= 0), tgt_a, -1)
-        # ordered[b, e, a]: live ally a's attack order names enemy e
-        ordered = (tgt_a.unsqueeze(1) == self._enemy_slots.unsqueeze(-1)) & alive_a.unsqueeze(1)
-        tgt_e = target[:, n:]
+        alive_a = alive[:n]
+        tgt_a = target[:n]
+        tgt_a = torch.where(alive.gather(0, tgt_a.clamp(min=0)) & (tgt_a >= 0), tgt_a, -1)
+        # ordered[e, a, b]: live ally a's attack order names enemy e
+        ordered = (tgt_a.unsqueeze(0) == col.enemy_slots) & alive_a.unsqueeze(0)
+        tgt_e = target[n:]
         ti = tgt_e.clamp(min=0)
-        d_ea = dist[:, n:, :n]  # [B, M, N]
-        d_cur = d_ea.gather(-1, ti.unsqueeze(-1)).squeeze(-1)
-        in_reach = d_cur <= self._reach[n:] + self._radius[ti]
+        d_ea = dist[n:, :n]  # [M, N, B]
+        d_cur = d_ea.gather(1, ti.unsqueeze(1)).squeeze(1)
+        in_reach = d_cur <= col.reach[n:] + self._radius[ti]
         keep = (
-            (tgt_e >= 0)
-            & alive_a.gather(-1, ti)
-            & (in_reach | ordered.gather(-1, ti.unsqueeze(-1)).squeeze(-1))
+            (tgt_e >= 0) & alive_a.gather(0, ti) & (in_reach | ordered.gather(1, ti.unsqueeze(1)).squeeze(1))
         )
-        in_scan = alive_a.unsqueeze(1) & (d_ea < self._scan_a)
-        rank = torch.where(in_scan, d_ea, torch.where(ordered, self._ordered_rank, math.inf))
-        best_rank, best = rank.min(-1)
+        in_scan = alive_a.unsqueeze(0) & (d_ea < col.scan_a)
+        rank = torch.where(in_scan, d_ea, torch.where(ordered, col.ordered_rank, math.inf))
+        best_rank, best = rank.min(1)
         tgt_e = torch.where(keep, tgt_e, torch.where(best_rank < math.inf, best, -1))
-        target = torch.where(act, torch.cat([tgt_a, tgt_e], -1), -1)
-        self.target = target
+        target = torch.where(act, torch.cat([tgt_a, tgt_e], 0), -1)
+        tick["target"] = target
 
         # --- 4. movement toward the target (until within reach), the move point or the attack point
         has_t = target >= 0
         tc = target.clamp(min=0)
-        reach = self._reach + self._radius[tc]
-        chase = has_t & (dist.gather(-1, tc.unsqueeze(-1)).squeeze(-1) > reach)
-        walk = act & (chase | torch.where(self._is_enemy, ~has_t, self.moving))
+        reach = col.reach + self._radius[tc]
+        chase = has_t & (dist.gather(1, tc.unsqueeze(1)).squeeze(1) > reach)
+        walk = act & (chase | torch.where(col.is_enemy, ~has_t, moving))
         # Units attacking in reach hold their ground (as in SC2): in a collision the other unit
         # takes (almost) all of the push, so a melee unit is not shoved out of its reach.
         give = torch.where(has_t & ~chase, _HOLD_GIVE, 1.0) * act
-        tpos = pos.gather(1, tc.unsqueeze(-1).expand(-1, -1, 2))
-        delta = torch.where(chase.unsqueeze(-1), tpos, self.move_goal) - pos
-        d = torch.linalg.vector_norm(delta, dim=-1)
-        stop = torch.where(chase, reach - _REACH_SLACK, self._arrival)
-        length = torch.minimum(self._step_len, d - stop).clamp(min=0.0)
-        pos = pos + delta * torch.where(walk, length / d.clamp(min=1e-9), 0.0).unsqueeze(-1)
-        self.pos, self._dist = self._separate(pos, give, self._passes)
-
-    def _pairwise(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``dx, dy, dist`` ``[B, U, U]`` with ``dx[b, i, j] = x_j - x_i``."""
-        x, y = pos[..., 0], pos[..., 1]
-        dx = x.unsqueeze(-2) - x.unsqueeze(-1)
-        dy = y.unsqueeze(-2) - y.unsqueeze(-1)
-        return dx, dy, torch.hypot(dx, dy)
+        delta_x = torch.where(chase, x.gather(0, tc), goal_x) - x
+        delta_y = torch.where(chase, y.gather(0, tc), goal_y) - y
+        d = _norm(delta_x, delta_y)
+        stop = torch.where(chase, reach - _REACH_SLACK, col.arrival)
+        length = torch.minimum(col.step_len, d - stop).clamp(min=0.0)
+        fraction = torch.where(walk, length / d.clamp(min=1e-9), 0.0)
+        tick["x"], tick["y"], tick["dist"] = self._separate(
+            x + delta_x * fraction, y + delta_y * fraction, give, self._passes
+        )
 
     def _separate(
-        self, pos: torch.Tensor, give: torch.Tensor, passes: int = 1
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``passes`` Jacobi passes of circle separation, each followed by the map clamp.
+        self, x: torch.Tensor, y: torch.Tensor, give: torch.Tensor, passes: int = 1
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``passes`` Jacobi passes of circle separation, each followed by the map clamp; units first.
 
         Args:
-            pos: ``[B, U, 2]`` positions.
-            give: ``[B, U]`` how readily each unit yields, > 0 (0: takes no part, e.g. dead). Of
+            x, y: ``[U, B]`` positions.
+            give: ``[U, B]`` how readily each unit yields, > 0 (0: takes no part, e.g. dead). Of
                 an overlapping pair ``(i, j)``, unit ``i`` moves back by ``give_i / (give_i +
                 give_j)`` of the overlap.
             passes: number of passes.
 
         Returns:
-            The new positions and the pairwise distances before the first push.
+            The new ``x, y`` and the pairwise distances ``[U, U, B]`` before the first push.
         """
-        gi, gj = give.unsqueeze(-1), give.unsqueeze(-2)
-        share = gi / (gi + gj).clamp(min=1e-9) * (gj > 0)  # [B, i, j]: i's share of the pair's overlap
+        col = self._col
+        gi, gj = give.unsqueeze(1), give.unsqueeze(0)
+        share = gi / (gi + gj).clamp(min=1e-9) * (gj > 0)  # [i, j, B]: i's share of the pair's overlap
         first = None
         for _ in range(passes):
-            x, y = pos[..., 0], pos[..., 1]
             # The tie offset gives two units on the same point a line of centres (the lower slot
             # goes west); a unit's own entry has dx = dy = 0 and so never pushes itself.
-            dx = x.unsqueeze(-2) - x.unsqueeze(-1) + self._tie
-            dy = y.unsqueeze(-2) - y.unsqueeze(-1)
+            dx = x.unsqueeze(0) - x.unsqueeze(1) + col.tie  # dx[i, j] = x_j - x_i
+            dy = y.unsqueeze(0) - y.unsqueeze(1)
             dist = torch.hypot(dx, dy)
             first = dist if first is None else first
-            scale = (self._rsum - dist).clamp(min=0.0) * share / dist.clamp(min=1e-9)
-            push = torch.cat([(scale * dx).sum(-1, keepdim=True), (scale * dy).sum(-1, keepdim=True)], -1)
-            pos = (pos - push).clamp(min=self._lo, max=self._hi)
-        return pos, first
+            scale = (col.rsum - dist).clamp(min=0.0) * share / dist.clamp(min=1e-9)
+            x = (x - (scale * dx).sum(1)).clamp(min=col.lo_x, max=col.hi_x)
+            y = (y - (scale * dy).sum(1)).clamp(min=col.lo_y, max=col.hi_y)
+        return x, y, first
 
     # ------------------------------------------------------------------ observations
     def _refresh(self) -> None:
-        """Recomputes the observation, mask, state, adjacency and metrics from the battle state."""
-        n, m, t = self.n_allies, self.n_enemies, self.n_types
-        pos, hp = self.pos, self.hp
-        b = pos.shape[0]
-        dx, dy, dist = self._pairwise(pos)
-        self._dist = dist  # exact distances for the first tick of the next step
-        alive = hp > 0
-        al = alive[:, :n]
-        al1, alf = al.unsqueeze(-1), al.unsqueeze(-1).float()
-        hpf, shf = hp * self._inv_hp_max, self.shield * self._inv_sh_max
-        probe = pos[:, :n].unsqueeze(2) + self._probe_dirs  # [B, N, 4, 2]
-        can_move = ((probe >= self._walk_lo) & (probe < self._walk_hi)).all(-1) & al1
-        d_e = dist[:, :n, n:]  # [B, N, M]
-        seen_e = al1 & alive[:, None, n:] & (d_e < SIGHT_RANGE)
-        attackable = seen_e & (d_e <= SHOOT_RANGE)
-        self.action_mask = torch.cat([~al1, al1, can_move, attackable], -1)
+        """Recomputes the observation, mask, state, adjacency and metrics from the battle state.
 
-        # The observation is filled block by block into one buffer; every feature of a unit that is
-        # not seen (or of a dead observer) stays 0. Features are those of SMAC: see the class doc.
-        obs = pos.new_zeros(b, n, self.obs_size)
-        obs[..., :4] = can_move
-        fe = 6 + t
-        enemy = obs[..., 4 : 4 + m * fe].unflatten(-1, (m, fe))
+        Computed units first (``[U, B]``, as the ticks), and turned batch-first at the end."""
+        n, col = self.n_allies, self._col
+        x, y = self.pos[..., 0].T, self.pos[..., 1].T  # [U, B]
+        dx = x.unsqueeze(0) - x.unsqueeze(1)  # dx[i, j] = x_j - x_i
+        dy = y.unsqueeze(0) - y.unsqueeze(1)
+        dist = torch.hypot(dx, dy)  # [i, j, B]
+        self._dist = dist  # exact distances for the first tick of the next step
+        alive = (self.hp > 0).T
+        al = alive[:n]
+        alf = al.float()
+        onehot = col.onehot.expand(-1, -1, x.shape[1])  # [U, T, B]
+        hpf, shf = self.hp.T * col.inv_hp_max, self.shield.T * col.inv_sh_max
+        # Move availability: the point half a move ahead is walkable.
+        px = x[:n].unsqueeze(1) + col.probe_x  # [N, 4, B]
+        py = y[:n].unsqueeze(1) + col.probe_y
+        walk_lo, walk_hi = self._walk_lo, self._walk_hi
+        can_move = (px >= walk_lo[0]) & (px < walk_hi[0]) & (py >= walk_lo[1]) & (py < walk_hi[1])
+        can_move = can_move & al.unsqueeze(1)
+        d_e = dist[:n, n:]  # [N, M, B]
+        seen_e = al.unsqueeze(1) & alive[n:].unsqueeze(0) & (d_e < SIGHT_RANGE)
+        attackable = seen_e & (d_e <= SHOOT_RANGE)
+        mask = torch.cat([~al.unsqueeze(1), al.unsqueeze(1), can_move, attackable], 1)  # [N, A, B]
+        self.action_mask = mask.permute(2, 0, 1).contiguous()
+
+        # The observation block by block, each [N, features, B], every feature of a unit that is
+        # not seen (or of a dead observer) 0; features are those of SMAC (see the class doc).
         se = seen_e.float()
         near = se / SIGHT_RANGE
-        enemy[..., 0] = attackable
-        enemy[..., 1] = d_e * near
-        enemy[..., 2] = dx[:, :n, n:] * near
-        enemy[..., 3] = dy[:, :n, n:] * near
-        enemy[..., 4] = hpf[:, None, n:] * se
-        enemy[..., 5] = shf[:, None, n:] * se
-        enemy[..., 6:] = self._onehot[n:] * se.unsqueeze(-1)
+        enemy = torch.cat(
+            [
+                torch.stack(
+                    [
+                        attackable.float(),
+                        d_e * near,
+                        dx[:n, n:] * near,
+                        dy[:n, n:] * near,
+                        hpf[n:].unsqueeze(0) * se,
+                        shf[n:].unsqueeze(0) * se,
+                    ],
+                    2,
+                ),
+                col.onehot[n:].unsqueeze(0) * se.unsqueeze(2),
+            ],
+            2,
+        )  # [N, M, 6 + T, B]
+        blocks = [can_move.float(), enemy.flatten(1, 2)]
         if n > 1:
-            fa = fe + (self.n_actions if self.scenario.obs_last_action else 0)
-            ally = obs[..., 4 + m * fe : 4 + m * fe + (n - 1) * fa].unflatten(-1, (n - 1, fa))
             others = self._others  # [N, N - 1]: the other allies of each ally, in slot order
-            rel = pos[:, others] - pos[:, :n].unsqueeze(2)  # [B, N, N - 1, 2]
-            d_a = torch.linalg.vector_norm(rel, dim=-1)
-            sa = (al1 & alive[:, others] & (d_a < SIGHT_RANGE)).float()
-            near = (sa / SIGHT_RANGE).unsqueeze(-1)
-            ally[..., 0] = sa
-            ally[..., 1] = d_a * near.squeeze(-1)
-            ally[..., 2:4] = rel * near
-            ally[..., 4] = hpf[:, others] * sa
-            ally[..., 5] = shf[:, others] * sa
-            ally[..., 6 : 6 + t] = self._onehot[others] * sa.unsqueeze(-1)
+            rel_x, rel_y = x[others] - x[:n].unsqueeze(1), y[others] - y[:n].unsqueeze(1)  # [N, N - 1, B]
+            d_a = _norm(rel_x, rel_y)
+            sa = (al.unsqueeze(1) & alive[others] & (d_a < SIGHT_RANGE)).float()
+            near = sa / SIGHT_RANGE
+            ally = [
+                torch.stack(
+                    [sa, d_a * near, rel_x * near, rel_y * near, hpf[others] * sa, shf[others] * sa], 2
+                ),
+                col.onehot[others] * sa.unsqueeze(2),
+            ]
             if self.scenario.obs_last_action:
-                ally[..., fe:] = self._last_action_onehot()[:, others] * sa.unsqueeze(-1)
-        own = obs[..., -(2 + t) :]
-        own[..., 0] = hpf[:, :n] * alf.squeeze(-1)
-        own[..., 1] = shf[:, :n] * alf.squeeze(-1)
-        own[..., 2:] = self._onehot[:n] * alf
-        self.observation = obs
+                ally.append(self._last_action_onehot().permute(1, 2, 0)[others] * sa.unsqueeze(2))
+            blocks.append(torch.cat(ally, 2).flatten(1, 2))  # N - 1 x [visible, ...]
+        own = torch.cat([torch.stack([hpf[:n], shf[:n]], 1), onehot[:n]], 1) * alf.unsqueeze(1)
+        self.observation = torch.cat([*blocks, own], 1).permute(2, 0, 1).contiguous()
 
-        xy = (pos - self._centre) / self._size
-        cd = (self.cooldown * self._cd_state).unsqueeze(-1)
-        unit = torch.cat(
-            [hpf.unsqueeze(-1), shf.unsqueeze(-1), self._onehot.expand(b, -1, -1)], -1
-        )  # [B, U, 2+T]
-        ally_state = torch.cat([unit[:, :n, :1], cd[:, :n], xy[:, :n], unit[:, :n, 1:]], -1)
-        enemy_state = torch.cat([unit[:, n:, :1], xy[:, n:], unit[:, n:, 1:]], -1)
-        parts = [(ally_state * alf).flatten(1), (enemy_state * alive[:, n:, None].float()).flatten(1)]
+        # The state: every unit's features (dead ones zeros), allies then enemies, then last actions.
+        sx, sy = (x - self._centre[0]) / self._size[0], (y - self._centre[1]) / self._size[1]
+        cd = self.cooldown.T * col.cd_state
+        ally_state = torch.cat([torch.stack([hpf, cd, sx, sy, shf], 1)[:n], onehot[:n]], 1) * alf.unsqueeze(1)
+        enemy_state = torch.cat([torch.stack([hpf, sx, sy, shf], 1)[n:], onehot[n:]], 1) * alive[
+            n:
+        ].float().unsqueeze(1)
+        parts = [ally_state.permute(2, 0, 1).flatten(1), enemy_state.permute(2, 0, 1).flatten(1)]
         if self.scenario.state_last_action:
             parts.append(self._last_action_onehot().flatten(1))
         self.state = torch.cat(parts, -1)
-        self.adjacency = al1 & al.unsqueeze(-2) & (dist[:, :n, :n] < SIGHT_RANGE) & self._offdiag[:n, :n]
-        self.alive = al
-        team = hp + self.shield
+        adjacency = al.unsqueeze(1) & al.unsqueeze(0) & (dist[:n, :n] < SIGHT_RANGE) & col.offdiag[:n, :n]
+        self.adjacency = adjacency.permute(2, 0, 1).contiguous()
+        self.alive = al.T.contiguous()
+        team = self.hp + self.shield
         self.ally_hp_loss = 1.0 - team[:, :n].sum(-1) / self._ally_total
         self.enemy_hp_loss = 1.0 - team[:, n:].sum(-1) / self._enemy_total
 
