@@ -15,6 +15,7 @@ Usage::
     python benchmarks/bench_skirmish.py                      # CPU, B in 1 64 1024 8192
     python benchmarks/bench_skirmish.py --device cuda --batch-sizes 1 1024 8192 65536
     python benchmarks/bench_skirmish.py --threads 1 --substeps 8 2 1   # steadier on a shared machine
+    git worktree add /tmp/base <rev> && python benchmarks/bench_skirmish.py --baseline /tmp/base
 
 Anchor (reference/envs.md): smaclite, a per-unit Python re-implementation of SMAC, runs 2s3z at
 ~49 steps/s on a 2-core CPU.
@@ -142,6 +143,38 @@ def bench_smax(python: str, batch_sizes: list[int], seconds: float, threads: int
     return {int(b): v for b, v in json.loads(out.stdout.strip().splitlines()[-1]).items()}
 
 
+def bench_baseline(checkout: str, args: argparse.Namespace) -> dict[tuple[int, int], list[float]]:
+    """``{(substeps, B): [core, core compiled]}`` of the c3f in ``checkout`` (another revision's
+    source tree), measured by this script in a subprocess that imports it instead of this one."""
+    argv = [sys.executable, __file__, "--core-json", "--task", args.task, "--device", args.device]
+    argv += ["--threads", str(args.threads), "--seconds", str(args.seconds), "--batch-sizes"]
+    argv += [str(b) for b in args.batch_sizes]
+    if args.substeps != [None]:
+        argv += ["--substeps", *map(str, args.substeps)]
+    if args.no_compile:
+        argv.append("--no-compile")
+    env = {**os.environ, "PYTHONPATH": os.path.abspath(checkout)}
+    out = subprocess.run(argv, capture_output=True, text=True, env=env, check=True)
+    lines = out.stdout.strip().splitlines()
+    print(f"baseline: {lines[0]}")
+    return {tuple(map(int, k.split(","))): v for k, v in json.loads(lines[-1]).items()}
+
+
+def _core_json(args: argparse.Namespace) -> None:
+    """``--core-json``: the core's columns only, as JSON (what :func:`bench_baseline` reads)."""
+    import c3f
+
+    print(f"c3f from {os.path.dirname(os.path.dirname(os.path.abspath(c3f.__file__)))}")
+    device, rows = torch.device(args.device), {}
+    for substeps in args.substeps:
+        kwargs = {} if substeps is None else {"substeps": substeps}
+        scenario = SkirmishScenario.from_name(args.task, **kwargs)
+        for b in args.batch_sizes:
+            compiled = math.nan if args.no_compile else bench_core(scenario, b, device, args.seconds, True)
+            rows[f"{scenario.substeps},{b}"] = [bench_core(scenario, b, device, args.seconds), compiled]
+    print(json.dumps(rows))
+
+
 def _timed(run, batch_size: int, device: torch.device, seconds: float) -> float:
     run(5)  # warm-up (and, with compile=True, the compilation)
     _sync(device)
@@ -168,8 +201,17 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     parser.add_argument("--smax-python", default=sys.executable, help="an interpreter with jaxmarl")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled columns")
+    parser.add_argument(
+        "--baseline",
+        metavar="DIR",
+        help="a c3f source tree of another revision (e.g. from `git worktree add`): its core, eager "
+        "and compiled, is measured in the same run as the baseline columns",
+    )
+    parser.add_argument("--core-json", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.core_json:
+        return _core_json(args)
     device = torch.device(args.device)
     print(machine_description())
     print(f"task {args.task}, device {device}; env-steps/s (B battles x steps/s)")
@@ -177,7 +219,10 @@ def main() -> None:
     print(
         f"SMAX 2s3z via {args.smax_python}: {'measured' if smax else 'n/a (jaxmarl does not import there)'}"
     )
+    baseline = bench_baseline(args.baseline, args) if args.baseline else {}
     header = ("core", "core compiled", "TorchRL", "TorchRL compiled", "SMAX per step", "SMAX scan 50")
+    if baseline:
+        header += ("baseline core", "baseline compiled")
     print(f"{'substeps':>8} {'B':>6} " + " ".join(f"{h:>16}" for h in header))
     for substeps in args.substeps:
         kwargs = {} if substeps is None else {"substeps": substeps}
@@ -190,6 +235,8 @@ def main() -> None:
                 math.nan if args.no_compile else bench_torchrl(scenario, b, device, args.seconds, True)
             )
             row += smax.get(b, [math.nan, math.nan])
+            if baseline:
+                row += baseline[(scenario.substeps, b)]
             cells = " ".join("n/a".rjust(16) if math.isnan(v) else f"{v:>16,.0f}" for v in row)
             print(f"{scenario.substeps:>8} {b:>6} {cells}", flush=True)
 
