@@ -510,8 +510,9 @@ def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
         f"# Fig. 6: {len(sequence_list(cfg))} held-out setting(s), {len(seeds)} seed(s)",
         "",
         f"{cfg.meta_train_episodes} battles per meta-training setting, {cfg.meta_test_episodes} fine-tuning "
-        f"battles, GRU {cfg.hidden_size}; greedy evaluations on {cfg.eval_battles} fixed battles; anchor "
-        f"{cfg.anchor_frames} frames. Mean [95 % percentile-bootstrap CI over seeds]"
+        f"battles, GRU {cfg.hidden_size}; greedy evaluations on {cfg.eval_battles} fixed battles; "
+        + (f"anchor {cfg.anchor_frames} frames" if cfg.anchor else "no anchor")
+        + ". Mean [95 % percentile-bootstrap CI over seeds]"
         + (" (one seed: the interval is the point)." if len(seeds) == 1 else "."),
         "",
         f"## Learning check on {setting}",

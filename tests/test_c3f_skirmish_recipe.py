@@ -57,6 +57,7 @@ def test_tiny_run_writes_the_figure_the_table_and_resumes(tmp_path):
     table = (tmp_path / "table.md").read_text()
     for label in ("C3F", "QMIX", "anchor"):
         assert f"| {label} |" in table
+    assert "anchor 800 frames" in table
     assert (tmp_path / "fig6.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # the stored evaluation of the last fine-tuned QMIX policy is that policy's, played again
@@ -132,6 +133,7 @@ def test_one_seed_gives_no_verdict_and_no_comparison(tmp_path):
     refs = {recipe.EASIEST: {"random": {"win": 0.0, "ally_hp_loss": 1.0}}}
     text = recipe.write_table(cfg, runs, refs, tmp_path)
     assert "no verdict (one seed)" in text and "Fewer than 2 seeds" in text and "## Comparison" not in text
+    assert "no anchor." in text and "anchor 1600 frames" not in text  # --no-anchor: no anchor budget
 
 
 def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
