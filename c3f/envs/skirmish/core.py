@@ -411,6 +411,8 @@ class SkirmishCore:
         self._col = SimpleNamespace(
             reach=self._reach[:, None],
             armor=self._armor[:, None],
+            damage=self._damage[:, None],
+            bonus=self._bonus[:, None],
             hit_slots=self._hit_slots[..., None],
             earlier=self._earlier[..., None],
             cd_max=self._cd_max[:, None],
@@ -729,9 +731,7 @@ class SkirmishCore:
         if self._skip_idle_ticks and not bool(fire.any()):
             shield, damaged = tick["shield"], torch.zeros_like(fire)
         else:
-            hit_damage = torch.where(
-                fire, self._damage[:, None] + self._bonus[:, None] * self._armored[tc], 0.0
-            )
+            hit_damage = torch.where(fire, col.damage + col.bonus * self._armored[tc], 0.0)
             hp, shield, _ = resolve_attacks(
                 hp, tick["shield"], col.armor, tc, hit_damage, col.hit_slots, col.earlier
             )
@@ -853,6 +853,7 @@ class SkirmishCore:
         mask = torch.cat([~al.unsqueeze(1), al.unsqueeze(1), can_move, attackable], 1)  # [N, A, B]
         self.action_mask = mask.permute(2, 0, 1).contiguous()
 
+        last_action = self._last_action_onehot()  # [B, N, A], for the observation and the state
         # The observation block by block, each [N, features, B], every feature of a unit that is
         # not seen (or of a dead observer) 0; features are those of SMAC (see the class doc).
         se = seen_e.float()
@@ -888,7 +889,7 @@ class SkirmishCore:
                 col.onehot[others] * sa.unsqueeze(2),
             ]
             if self.scenario.obs_last_action:
-                ally.append(self._last_action_onehot().permute(1, 2, 0)[others] * sa.unsqueeze(2))
+                ally.append(last_action.permute(1, 2, 0)[others] * sa.unsqueeze(2))
             blocks.append(torch.cat(ally, 2).flatten(1, 2))  # N - 1 x [visible, ...]
         own = torch.cat([torch.stack([hpf[:n], shf[:n]], 1), onehot[:n]], 1) * alf.unsqueeze(1)
         self.observation = torch.cat([*blocks, own], 1).permute(2, 0, 1).contiguous()
@@ -902,7 +903,7 @@ class SkirmishCore:
         ].float().unsqueeze(1)
         parts = [ally_state.permute(2, 0, 1).flatten(1), enemy_state.permute(2, 0, 1).flatten(1)]
         if self.scenario.state_last_action:
-            parts.append(self._last_action_onehot().flatten(1))
+            parts.append(last_action.flatten(1))
         self.state = torch.cat(parts, -1)
         adjacency = al.unsqueeze(1) & al.unsqueeze(0) & (dist[:n, :n] < SIGHT_RANGE) & col.offdiag[:n, :n]
         self.adjacency = adjacency.permute(2, 0, 1).contiguous()
