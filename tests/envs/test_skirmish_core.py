@@ -398,6 +398,27 @@ def test_batch_equals_single_battles_with_the_same_seeds():
     assert compared == steps and episodes >= 2
 
 
+def test_a_partial_reset_refreshes_its_battles_as_a_full_refresh_does():
+    core = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=5, seed=3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(12):
+        core.step(masked_random(core.action_mask, g))
+    keys = ("observation", "state", "action_mask", "adjacency", "alive", "ally_hp_loss", "enemy_hp_loss")
+    handed_out = {k: getattr(core, k) for k in keys}
+    kept = {k: v.clone() for k, v in handed_out.items()}
+    core.reset(torch.tensor([False, True, False, True, False]))
+    partial = {k: getattr(core, k).clone() for k in keys}
+    partial_dist = core._dist.clone()
+    core._refresh()  # the whole batch from the same state: the oracle
+    for k in keys:
+        assert torch.equal(partial[k], getattr(core, k)), k
+        assert torch.equal(handed_out[k], kept[k]), f"{k} handed out before the reset was overwritten"
+    assert torch.equal(partial_dist, core._dist)
+    for k in ("observation", "state"):  # the reset battles did change
+        assert not torch.equal(partial[k][[1, 3]], kept[k][[1, 3]]), k
+        assert torch.equal(partial[k][[0, 2, 4]], kept[k][[0, 2, 4]]), k
+
+
 def test_seeds_control_the_spawn_jitter_only():
     scenario = SkirmishScenario.from_name("2s3z_vs_2s3z")
     a, b, c = (SkirmishCore(scenario, seed=s) for s in (5, 5, 6))

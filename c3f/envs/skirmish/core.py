@@ -539,8 +539,7 @@ class SkirmishCore:
         idx = mask.nonzero().squeeze(-1)
         k = idx.numel()
         if k == 0:
-            self._refresh()
-            return
+            return  # nothing changes
         pos = self._spawn.expand(k, -1, -1).clone()
         if self.scenario.spawn_noise > 0:
             noise = torch.stack(
@@ -565,7 +564,7 @@ class SkirmishCore:
         self.step_count[idx] = 0
         for t in (self.terminated, self.truncated, self.won):
             t[idx] = False
-        self._refresh()
+        self._refresh(None if k == b else idx)
 
     # ------------------------------------------------------------------ stepping
     def step(
@@ -826,21 +825,48 @@ class SkirmishCore:
         return x, y, first
 
     # ------------------------------------------------------------------ observations
-    def _refresh(self) -> None:
-        """Recomputes the observation, mask, state, adjacency and metrics from the battle state.
+    def _refresh(self, idx: torch.Tensor | None = None) -> None:
+        """Recomputes the observation, mask, state, adjacency and metrics from the battle state: of
+        every battle, or only of the battles ``idx`` (int ``[k]``; a reset of a few battles then
+        costs a few battles' work, not the whole batch's).
 
-        Computed units first (``[U, B]``, as the ticks), and turned batch-first at the end."""
+        The rows of ``idx`` are written out of place: tensors handed out before (the front-ends'
+        last observations) keep their values."""
+        if idx is None:
+            out = self._observe(self.pos, self.hp, self.shield, self.cooldown, self.last_action)
+            self._dist = out.pop("dist")
+            for name, value in out.items():
+                setattr(self, name, value)
+            return
+        sel = (self.pos[idx], self.hp[idx], self.shield[idx], self.cooldown[idx], self.last_action[idx])
+        out = self._observe(*sel)
+        self._dist = self._dist.index_copy(-1, idx, out.pop("dist"))
+        for name, value in out.items():
+            setattr(self, name, getattr(self, name).index_copy(0, idx, value))
+
+    def _observe(
+        self,
+        pos: torch.Tensor,
+        hp: torch.Tensor,
+        shield: torch.Tensor,
+        cooldown: torch.Tensor,
+        last_action: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """The observation, mask, state, adjacency, metrics and pairwise distances of the battles
+        whose state is given (batch-first, as the core holds it).
+
+        Computed units first (``[U, B]``, as the ticks), and turned batch-first at the end; the
+        distances stay units first (``dist [U, U, B]``, exact for the first tick of the next step)."""
         n, col = self.n_allies, self._col
-        x, y = self.pos[..., 0].T, self.pos[..., 1].T  # [U, B]
+        x, y = pos[..., 0].T, pos[..., 1].T  # [U, B]
         dx = x.unsqueeze(0) - x.unsqueeze(1)  # dx[i, j] = x_j - x_i
         dy = y.unsqueeze(0) - y.unsqueeze(1)
         dist = torch.hypot(dx, dy)  # [i, j, B]
-        self._dist = dist  # exact distances for the first tick of the next step
-        alive = (self.hp > 0).T
+        alive = (hp > 0).T
         al = alive[:n]
         alf = al.float()
         onehot = col.onehot.expand(-1, -1, x.shape[1])  # [U, T, B]
-        hpf, shf = self.hp.T * col.inv_hp_max, self.shield.T * col.inv_sh_max
+        hpf, shf = hp.T * col.inv_hp_max, shield.T * col.inv_sh_max
         # Move availability: the point half a move ahead is walkable.
         px = x[:n].unsqueeze(1) + col.probe_x  # [N, 4, B]
         py = y[:n].unsqueeze(1) + col.probe_y
@@ -851,9 +877,8 @@ class SkirmishCore:
         seen_e = al.unsqueeze(1) & alive[n:].unsqueeze(0) & (d_e < SIGHT_RANGE)
         attackable = seen_e & (d_e <= SHOOT_RANGE)
         mask = torch.cat([~al.unsqueeze(1), al.unsqueeze(1), can_move, attackable], 1)  # [N, A, B]
-        self.action_mask = mask.permute(2, 0, 1).contiguous()
 
-        last_action = self._last_action_onehot()  # [B, N, A], for the observation and the state
+        last_action = self._last_action_onehot(last_action)  # [B, N, A], for the observation and the state
         # The observation block by block, each [N, features, B], every feature of a unit that is
         # not seen (or of a dead observer) 0; features are those of SMAC (see the class doc).
         se = seen_e.float()
@@ -892,11 +917,11 @@ class SkirmishCore:
                 ally.append(last_action.permute(1, 2, 0)[others] * sa.unsqueeze(2))
             blocks.append(torch.cat(ally, 2).flatten(1, 2))  # N - 1 x [visible, ...]
         own = torch.cat([torch.stack([hpf[:n], shf[:n]], 1), onehot[:n]], 1) * alf.unsqueeze(1)
-        self.observation = torch.cat([*blocks, own], 1).permute(2, 0, 1).contiguous()
+        observation = torch.cat([*blocks, own], 1).permute(2, 0, 1).contiguous()
 
         # The state: every unit's features (dead ones zeros), allies then enemies, then last actions.
         sx, sy = (x - self._centre[0]) / self._size[0], (y - self._centre[1]) / self._size[1]
-        cd = self.cooldown.T * col.cd_state
+        cd = cooldown.T * col.cd_state
         ally_state = torch.cat([torch.stack([hpf, cd, sx, sy, shf], 1)[:n], onehot[:n]], 1) * alf.unsqueeze(1)
         enemy_state = torch.cat([torch.stack([hpf, sx, sy, shf], 1)[n:], onehot[n:]], 1) * alive[
             n:
@@ -904,16 +929,20 @@ class SkirmishCore:
         parts = [ally_state.permute(2, 0, 1).flatten(1), enemy_state.permute(2, 0, 1).flatten(1)]
         if self.scenario.state_last_action:
             parts.append(last_action.flatten(1))
-        self.state = torch.cat(parts, -1)
         adjacency = al.unsqueeze(1) & al.unsqueeze(0) & (dist[:n, :n] < SIGHT_RANGE) & col.offdiag[:n, :n]
-        self.adjacency = adjacency.permute(2, 0, 1).contiguous()
-        self.alive = al.T.contiguous()
-        team = self.hp + self.shield
-        self.ally_hp_loss = 1.0 - team[:, :n].sum(-1) / self._ally_total
-        self.enemy_hp_loss = 1.0 - team[:, n:].sum(-1) / self._enemy_total
+        team = hp + shield
+        return {
+            "dist": dist,
+            "action_mask": mask.permute(2, 0, 1).contiguous(),
+            "observation": observation,
+            "state": torch.cat(parts, -1),
+            "adjacency": adjacency.permute(2, 0, 1).contiguous(),
+            "alive": al.T.contiguous(),
+            "ally_hp_loss": 1.0 - team[:, :n].sum(-1) / self._ally_total,
+            "enemy_hp_loss": 1.0 - team[:, n:].sum(-1) / self._enemy_total,
+        }
 
-    def _last_action_onehot(self) -> torch.Tensor:
-        la = self.last_action
+    def _last_action_onehot(self, la: torch.Tensor) -> torch.Tensor:
         return torch.nn.functional.one_hot(la.clamp(min=0), self.n_actions).float() * (la >= 0).unsqueeze(-1)
 
     # ------------------------------------------------------------------ helpers
