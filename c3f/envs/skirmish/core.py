@@ -224,6 +224,15 @@ def _norm(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(torch.stack([x, y], -1), dim=-1)
 
 
+def _batch_first(t: torch.Tensor) -> torch.Tensor:
+    """A units-first ``[..., B]`` tensor as a contiguous ``[B, ...]`` one.
+
+    As one 2-d transpose: on CPU that copy is about twice as fast as ``permute(-1, 0, ...)`` of the
+    n-d tensor (0.39 against 0.65 ms for ``[5, 80, 1024]``, one thread).
+    """
+    return t.reshape(-1, t.shape[-1]).t().contiguous().view(t.shape[-1], *t.shape[:-1])
+
+
 def _int_at_least(value, arg: str, minimum: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{arg}={value!r}; expected an int >= {minimum}")
@@ -879,45 +888,45 @@ class SkirmishCore:
         mask = torch.cat([~al.unsqueeze(1), al.unsqueeze(1), can_move, attackable], 1)  # [N, A, B]
 
         last_action = self._last_action_onehot(last_action)  # [B, N, A], for the observation and the state
-        # The observation block by block, each [N, features, B], every feature of a unit that is
-        # not seen (or of a dead observer) 0; features are those of SMAC (see the class doc).
+        # The observation, written block by block into one units-first buffer [N, F, B] and turned
+        # batch-first once; every feature of a unit that is not seen (or of a dead observer) is 0.
+        # Features are those of SMAC, at the offsets of observation_entities() (see the class doc).
+        m, t = self.n_enemies, self.n_types
+        obs = x.new_empty(n, self.obs_size, x.shape[1])
+        obs[:, :4] = can_move
         se = seen_e.float()
         near = se / SIGHT_RANGE
-        enemy = torch.cat(
-            [
-                torch.stack(
-                    [
-                        attackable.float(),
-                        d_e * near,
-                        dx[:n, n:] * near,
-                        dy[:n, n:] * near,
-                        hpf[n:].unsqueeze(0) * se,
-                        shf[n:].unsqueeze(0) * se,
-                    ],
-                    2,
-                ),
-                col.onehot[n:].unsqueeze(0) * se.unsqueeze(2),
-            ],
-            2,
-        )  # [N, M, 6 + T, B]
-        blocks = [can_move.float(), enemy.flatten(1, 2)]
+        enemy = obs[:, 4 : 4 + m * (6 + t)].unflatten(1, (m, 6 + t))  # [N, M, 6 + T, B]
+        enemy[:, :, 0] = attackable
+        enemy[:, :, 1] = d_e * near
+        enemy[:, :, 2] = dx[:n, n:] * near
+        enemy[:, :, 3] = dy[:n, n:] * near
+        enemy[:, :, 4] = hpf[n:] * se
+        enemy[:, :, 5] = shf[n:] * se
+        enemy[:, :, 6:] = col.onehot[n:] * se.unsqueeze(2)
         if n > 1:
             others = self._others  # [N, N - 1]: the other allies of each ally, in slot order
             rel_x, rel_y = x[others] - x[:n].unsqueeze(1), y[others] - y[:n].unsqueeze(1)  # [N, N - 1, B]
             d_a = _norm(rel_x, rel_y)
             sa = (al.unsqueeze(1) & alive[others] & (d_a < SIGHT_RANGE)).float()
             near = sa / SIGHT_RANGE
-            ally = [
-                torch.stack(
-                    [sa, d_a * near, rel_x * near, rel_y * near, hpf[others] * sa, shf[others] * sa], 2
-                ),
-                col.onehot[others] * sa.unsqueeze(2),
-            ]
+            size = 6 + t + (self.n_actions if self.scenario.obs_last_action else 0)
+            start = 4 + m * (6 + t)
+            ally = obs[:, start : start + (n - 1) * size].unflatten(1, (n - 1, size))  # [N, N - 1, size, B]
+            ally[:, :, 0] = sa
+            ally[:, :, 1] = d_a * near
+            ally[:, :, 2] = rel_x * near
+            ally[:, :, 3] = rel_y * near
+            ally[:, :, 4] = hpf[others] * sa
+            ally[:, :, 5] = shf[others] * sa
+            ally[:, :, 6 : 6 + t] = col.onehot[others] * sa.unsqueeze(2)
             if self.scenario.obs_last_action:
-                ally.append(last_action.permute(1, 2, 0)[others] * sa.unsqueeze(2))
-            blocks.append(torch.cat(ally, 2).flatten(1, 2))  # N - 1 x [visible, ...]
-        own = torch.cat([torch.stack([hpf[:n], shf[:n]], 1), onehot[:n]], 1) * alf.unsqueeze(1)
-        observation = torch.cat([*blocks, own], 1).permute(2, 0, 1).contiguous()
+                ally[:, :, 6 + t :] = last_action.permute(1, 2, 0)[others] * sa.unsqueeze(2)
+        own = obs[:, self.obs_size - (2 + t) :]
+        own[:, 0] = hpf[:n] * alf
+        own[:, 1] = shf[:n] * alf
+        own[:, 2:] = onehot[:n] * alf.unsqueeze(1)
+        observation = _batch_first(obs)
 
         # The state: every unit's features (dead ones zeros), allies then enemies, then last actions.
         sx, sy = (x - self._centre[0]) / self._size[0], (y - self._centre[1]) / self._size[1]
@@ -926,17 +935,17 @@ class SkirmishCore:
         enemy_state = torch.cat([torch.stack([hpf, sx, sy, shf], 1)[n:], onehot[n:]], 1) * alive[
             n:
         ].float().unsqueeze(1)
-        parts = [ally_state.permute(2, 0, 1).flatten(1), enemy_state.permute(2, 0, 1).flatten(1)]
+        parts = [_batch_first(ally_state).flatten(1), _batch_first(enemy_state).flatten(1)]
         if self.scenario.state_last_action:
             parts.append(last_action.flatten(1))
         adjacency = al.unsqueeze(1) & al.unsqueeze(0) & (dist[:n, :n] < SIGHT_RANGE) & col.offdiag[:n, :n]
         team = hp + shield
         return {
             "dist": dist,
-            "action_mask": mask.permute(2, 0, 1).contiguous(),
+            "action_mask": _batch_first(mask),
             "observation": observation,
             "state": torch.cat(parts, -1),
-            "adjacency": adjacency.permute(2, 0, 1).contiguous(),
+            "adjacency": _batch_first(adjacency),
             "alive": al.T.contiguous(),
             "ally_hp_loss": 1.0 - team[:, :n].sum(-1) / self._ally_total,
             "enemy_hp_loss": 1.0 - team[:, n:].sum(-1) / self._enemy_total,
