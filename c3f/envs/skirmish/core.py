@@ -367,51 +367,50 @@ class SkirmishCore:
         present = self._present.float()
         self._hp_max = const([st.hp for st in stats]) * present
         self._sh_max = const([st.shield for st in stats]) * present
-        self._inv_hp_max = torch.where(self._hp_max > 0, 1.0 / self._hp_max.clamp(min=1e-9), 0.0)
-        self._inv_sh_max = torch.where(self._sh_max > 0, 1.0 / self._sh_max.clamp(min=1e-9), 0.0)
-        self._armor = const([st.armor for st in stats])
-        self._damage = const([st.damage for st in stats])
-        self._bonus = const([st.bonus_vs_armored for st in stats])
+        inv_hp_max = torch.where(self._hp_max > 0, 1.0 / self._hp_max.clamp(min=1e-9), 0.0)
+        inv_sh_max = torch.where(self._sh_max > 0, 1.0 / self._sh_max.clamp(min=1e-9), 0.0)
+        armor = const([st.armor for st in stats])
+        damage = const([st.damage for st in stats])
+        bonus = const([st.bonus_vs_armored for st in stats])
         self._armored = const([float(st.armored) for st in stats])
         max_hits = max(st.attacks for st in UNIT_TYPES.values())
-        self._hit_slots = const([[float(h < st.attacks) for st in stats] for h in range(max_hits)])  # [H, U]
-        self._cd_max = const([st.cooldown for st in stats])
+        hit_slots = const([[float(h < st.attacks) for st in stats] for h in range(max_hits)])  # [H, U]
+        cd_max = const([st.cooldown for st in stats])
         self._radius = const([st.radius for st in stats])
-        self._speed = const([st.speed for st in stats])
-        self._step_len = self._speed * self.dt  # the farthest a unit walks in one tick
-        self._arrival = torch.where(torch.arange(u, device=dev) >= n, _ARRIVAL_RADIUS, 0.0)
+        speed = const([st.speed for st in stats])
+        step_len = speed * self.dt  # the farthest a unit walks in one tick
+        arrival = torch.where(torch.arange(u, device=dev) >= n, _ARRIVAL_RADIUS, 0.0)
         self._reach = const([st.attack_range + st.radius for st in stats])  # + target radius at use
-        self._cd_state = const([GAME_LOOPS_PER_SECOND / st.cooldown_norm for st in stats])
+        cd_state = const([GAME_LOOPS_PER_SECOND / st.cooldown_norm for st in stats])
         onehot = torch.zeros(u, self.n_types, device=dev)
         for i, t in enumerate(slots):
             if t is not None:
                 onehot[i, names.index(t)] = 1.0
-        self._onehot = onehot
-        self._is_enemy = torch.arange(u, device=dev) >= n
-        self._enemy_slots = torch.arange(n, u, device=dev)
-        self._ordered_rank = _ORDERED_RANK + torch.arange(n, device=dev, dtype=torch.float32)
-        self._scan_a = SCAN_RANGE + self._radius[:n]  # acquisition distance of each ally as a target
+        is_enemy = torch.arange(u, device=dev) >= n
+        enemy_slots = torch.arange(n, u, device=dev)
+        ordered_rank = _ORDERED_RANK + torch.arange(n, device=dev, dtype=torch.float32)
+        scan_a = SCAN_RANGE + self._radius[:n]  # acquisition distance of each ally as a target
         self._rsum = self._radius[:, None] + self._radius[None, :]
-        self._offdiag = ~torch.eye(u, dtype=torch.bool, device=dev)
-        self._earlier = torch.ones(u, u, dtype=torch.bool, device=dev).tril(-1)
+        offdiag = ~torch.eye(u, dtype=torch.bool, device=dev)
+        earlier = torch.ones(u, u, dtype=torch.bool, device=dev).tril(-1)
         self._others = torch.tensor(
             [[j for j in range(n) if j != i] for i in range(n)], dtype=torch.long, device=dev
         ).reshape(n, n - 1)
         # A tiny fixed offset between every pair so that two units on the same point still have a
         # line of centres to be pushed apart along (the lower slot goes west).
         sign = torch.sign(torch.arange(u, device=dev)[None, :] - torch.arange(u, device=dev)[:, None]).float()
-        self._tie = sign * 1e-5
+        tie = sign * 1e-5
         w, h = s.map_size
         self._size = const([w, h])
         self._centre = self._size / 2
         (x0, x1), (y0, y1) = s.walkable
         self._walk_lo, self._walk_hi = const([x0, y0]), const([x1, y1])
-        self._lo = self._walk_lo + self._radius[:, None]
-        self._hi = self._walk_hi - self._radius[:, None]
+        lo = self._walk_lo + self._radius[:, None]
+        hi = self._walk_hi - self._radius[:, None]
         dirs = torch.zeros(self.n_actions, 2, device=dev)
         dirs[2:6] = const(_MOVE_DIRS)
         self._action_dirs = dirs * MOVE_AMOUNT
-        self._probe_dirs = const(_MOVE_DIRS) * (MOVE_AMOUNT / 2)  # SMAC probes half the move amount
+        probe_dirs = const(_MOVE_DIRS) * (MOVE_AMOUNT / 2)  # SMAC probes half the move amount
         self._attack_point = const(s.attack_point if s.attack_point is not None else s.ally_spawn)
         self._spawn = self._formation()
         # The ticks run units first ([U, B] tensors: the battles are the contiguous dim, so every
@@ -419,32 +418,32 @@ class SkirmishCore:
         # per-unit constants as columns.
         self._col = SimpleNamespace(
             reach=self._reach[:, None],
-            armor=self._armor[:, None],
-            damage=self._damage[:, None],
-            bonus=self._bonus[:, None],
-            hit_slots=self._hit_slots[..., None],
-            earlier=self._earlier[..., None],
-            cd_max=self._cd_max[:, None],
+            armor=armor[:, None],
+            damage=damage[:, None],
+            bonus=bonus[:, None],
+            hit_slots=hit_slots[..., None],
+            earlier=earlier[..., None],
+            cd_max=cd_max[:, None],
             sh_max=self._sh_max[:, None],
-            enemy_slots=self._enemy_slots[:, None, None],
-            scan_a=self._scan_a[None, :, None],
-            ordered_rank=self._ordered_rank[None, :, None],
-            is_enemy=self._is_enemy[:, None],
-            step_len=self._step_len[:, None],
-            arrival=self._arrival[:, None],
+            enemy_slots=enemy_slots[:, None, None],
+            scan_a=scan_a[None, :, None],
+            ordered_rank=ordered_rank[None, :, None],
+            is_enemy=is_enemy[:, None],
+            step_len=step_len[:, None],
+            arrival=arrival[:, None],
             rsum=self._rsum[..., None],
-            tie=self._tie[..., None],
-            lo_x=self._lo[:, :1],
-            lo_y=self._lo[:, 1:],
-            hi_x=self._hi[:, :1],
-            hi_y=self._hi[:, 1:],
-            inv_hp_max=self._inv_hp_max[:, None],
-            inv_sh_max=self._inv_sh_max[:, None],
-            probe_x=self._probe_dirs[:, :1],  # [4, 1]
-            probe_y=self._probe_dirs[:, 1:],
-            onehot=self._onehot[..., None],  # [U, T, 1]
-            cd_state=self._cd_state[:, None],
-            offdiag=self._offdiag[..., None],
+            tie=tie[..., None],
+            lo_x=lo[:, :1],
+            lo_y=lo[:, 1:],
+            hi_x=hi[:, :1],
+            hi_y=hi[:, 1:],
+            inv_hp_max=inv_hp_max[:, None],
+            inv_sh_max=inv_sh_max[:, None],
+            probe_x=probe_dirs[:, :1],  # [4, 1]
+            probe_y=probe_dirs[:, 1:],
+            onehot=onehot[..., None],  # [U, T, 1]
+            cd_state=cd_state[:, None],
+            offdiag=offdiag[..., None],
         )
         team_max = self._hp_max + self._sh_max
         self._ally_total = team_max[:n].sum()
