@@ -2,7 +2,10 @@
 
 Measures the battle core alone and the TorchRL env (``step_and_maybe_reset``, the collector's
 path) at several batch sizes; finished battles are reset as they end. One env-step is one battle
-advancing one step (0.357 s of game time), so ``env-steps/s = B x steps/s``.
+advancing one step (0.357 s of game time), so ``env-steps/s = B x steps/s``. The clock starts after
+one episode limit of steps (120 for 2s3z): by then the battles end at spread-out steps, a few
+resets every step, as in a long collection. (Timed from the first step, all battles of a batch
+would run their first episode in step, and a 2 s window at large B would hold few resets.)
 
 Columns: the core eager and with ``compile=True`` (one compiled graph per step, compiled before
 the timing starts), the TorchRL env on both, and JaxMARL's SMAX (``HeuristicEnemySMAX`` on 2s3z,
@@ -62,7 +65,7 @@ def bench_core(
             elif done.any():
                 core.reset(done)
 
-    return _timed(run, batch_size, device, seconds)
+    return _timed(run, batch_size, device, seconds, scenario.episode_limit)
 
 
 def bench_torchrl(
@@ -77,7 +80,7 @@ def bench_torchrl(
             td.set(("agents", "action"), _random_valid(td.get(("agents", "action_mask"))))
             _, td = env.step_and_maybe_reset(td)
 
-    return _timed(run, batch_size, device, seconds)
+    return _timed(run, batch_size, device, seconds, scenario.episode_limit)
 
 
 # Run by --smax-python: env-steps/s of SMAX 2s3z at each B given in argv, one jitted call per step
@@ -175,8 +178,8 @@ def _core_json(args: argparse.Namespace) -> None:
     print(json.dumps(rows))
 
 
-def _timed(run, batch_size: int, device: torch.device, seconds: float) -> float:
-    run(5)  # warm-up (and, with compile=True, the compilation)
+def _timed(run, batch_size: int, device: torch.device, seconds: float, warmup_steps: int) -> float:
+    run(warmup_steps)  # warm-up (the compilation, and battles that end at spread-out steps)
     _sync(device)
     steps, elapsed, chunk = 0, 0.0, 5
     while elapsed < seconds:

@@ -225,6 +225,27 @@ def test_the_compiled_step_plays_the_eager_rules(batch_size):
             getattr(compiled, name).copy_(getattr(eager, name))
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("batch_size", [8, 300])  # one graph per step / one per tick (B > 256)
+def test_partial_resets_do_not_recompile_the_compiled_step(batch_size):
+    """A reset of some battles hands the compiled step tensors of the layout it was compiled for
+    (a stride mismatch recompiled the step after every partial reset: 70 env-steps/s at B = 64)."""
+    core = SkirmishCore(
+        SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=batch_size, seed=1, compile=True
+    )
+    g = torch.Generator().manual_seed(0)
+    core.step(random_actions(core, g))  # compiles
+    partial = 0
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        for _ in range(200):
+            core.step(random_actions(core, g))
+            done = core.done
+            if done.any():
+                partial += int(not done.all())
+                core.reset(done)
+    assert partial >= 2
+
+
 def test_compile_must_be_a_bool():
     with pytest.raises(ValueError, match="compile='yes'; expected a bool"):
         SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), compile="yes")

@@ -233,6 +233,14 @@ def _batch_first(t: torch.Tensor) -> torch.Tensor:
     return t.reshape(-1, t.shape[-1]).t().contiguous().view(t.shape[-1], *t.shape[:-1])
 
 
+def _rows_replaced(t: torch.Tensor, dim: int, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """A copy of ``t`` with its entries ``idx`` along ``dim`` replaced by ``rows``, in ``t``'s memory
+    layout: a compiled step guards on the strides of what it reads (``index_copy`` would return a
+    contiguous tensor, and the next step would recompile)."""
+    out = t.clone()  # preserves the strides
+    return out.index_copy_(dim, idx, rows)
+
+
 def _int_at_least(value, arg: str, minimum: int) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         raise ValueError(f"{arg}={value!r}; expected an int >= {minimum}")
@@ -848,9 +856,9 @@ class SkirmishCore:
             return
         sel = (self.pos[idx], self.hp[idx], self.shield[idx], self.cooldown[idx], self.last_action[idx])
         out = self._observe(*sel)
-        self._dist = self._dist.index_copy(-1, idx, out.pop("dist"))
+        self._dist = _rows_replaced(self._dist, -1, idx, out.pop("dist"))
         for name, value in out.items():
-            setattr(self, name, getattr(self, name).index_copy(0, idx, value))
+            setattr(self, name, _rows_replaced(getattr(self, name), 0, idx, value))
 
     def _observe(
         self,
