@@ -227,8 +227,9 @@ def _norm(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 def _batch_first(t: torch.Tensor) -> torch.Tensor:
     """A units-first ``[..., B]`` tensor as a contiguous ``[B, ...]`` one.
 
-    As one 2-d transpose: on CPU that copy is about twice as fast as ``permute(-1, 0, ...)`` of the
-    n-d tensor (0.39 against 0.65 ms for ``[5, 80, 1024]``, one thread).
+    As one 2-d transpose: on CPU that copy is faster than ``permute(-1, 0, ...)`` of the n-d tensor
+    (``[5, 80, 1024]``, one thread: 0.39 against 0.65 ms from a hot cache, about 0.9 against 1.3 ms
+    from a cold one on a loaded machine).
     """
     return t.reshape(-1, t.shape[-1]).t().contiguous().view(t.shape[-1], *t.shape[:-1])
 
