@@ -59,6 +59,10 @@ class Config:
     episodes_per_poll: int = 8
     updates_per_episode: int = 1
     eps_anneal_steps: int = 20_000
+    # Episodes between a run's checkpoints (0: at every evaluation). A checkpoint holds the replay
+    # (about 0.9 GB for 2000 battles of 2s3z): the trainer's default, every 10 episodes, cost
+    # more time than the training once the replay had filled.
+    checkpoint_every: int = 0
     threads: int = 1
     outdir: str = "runs/skirmish_learning_check"
 
@@ -76,6 +80,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
     for name in ("episodes", "eval_every", "eval_battles", "episodes_per_poll", "threads"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")
+    if cfg.checkpoint_every < 0:
+        parser.error(
+            f"--checkpoint-every {cfg.checkpoint_every}; expected an int >= 0 (0: at every evaluation)"
+        )
     if cfg.eval_every % cfg.episodes_per_poll or cfg.episodes % cfg.eval_every:
         parser.error(
             f"--eval-every {cfg.eval_every} must be a multiple of --episodes-per-poll "
@@ -86,8 +94,9 @@ def parse_config(argv: list[str] | None = None) -> Config:
 
 def run_dir(cfg: Config) -> Path:
     """``outdir/runs/<hash of the training settings>``: a rerun resumes (with more ``--episodes`` it
-    trains on from the last checkpoint), changed settings start afresh."""
-    skip = ("algorithms", "seeds", "outdir", "threads", "episodes")
+    trains on from the last checkpoint), changed settings start afresh. (How often a run is
+    checkpointed does not change it: resuming is exact.)"""
+    skip = ("algorithms", "seeds", "outdir", "threads", "episodes", "checkpoint_every")
     keep = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip}
     return (
         Path(cfg.outdir) / "runs" / hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
@@ -126,7 +135,13 @@ def train_and_evaluate(cfg: Config, algorithm_name: str, seed: int, rundir: Path
         if stop in done:
             continue
         result = SubTaskTrainer(
-            task, algorithm, trainer, episodes=stop, seed=seed, checkpoint_path=rundir / "run.pt"
+            task,
+            algorithm,
+            trainer,
+            episodes=stop,
+            seed=seed,
+            checkpoint_path=rundir / "run.pt",
+            checkpoint_every=cfg.checkpoint_every or cfg.eval_every,
         ).run()
         out = greedy_episodes(
             algorithm,

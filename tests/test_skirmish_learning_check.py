@@ -37,8 +37,26 @@ def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path):
     assert (tmp_path / "learning_check.md").read_text() == table
 
 
+def test_how_often_a_run_is_checkpointed_changes_nothing(tmp_path):
+    """A run resumed with another --checkpoint-every continues in the same run folder, and ends
+    where an uninterrupted run with the default ends (resuming is exact)."""
+    base = list(TINY)
+    base[base.index("--episodes") + 1] = "4"
+    first = _run(*base, "--outdir", str(tmp_path / "a"))
+    assert first.returncode == 0, first.stderr[-3000:]
+    resumed = _run(*TINY, "--checkpoint-every", "2", "--outdir", str(tmp_path / "a"))
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "episode 4:" not in resumed.stdout and "episode 8:" in resumed.stdout
+    straight = _run(*TINY, "--outdir", str(tmp_path / "b"))
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    csv_a, csv_b = ((tmp_path / d / "learning_check.csv").read_text() for d in "ab")
+    assert csv_a == csv_b
+
+
 def test_bad_flags_name_the_flag(tmp_path):
     out = _run("--algorithms", "ppo", "--outdir", str(tmp_path))
     assert out.returncode == 2 and "--algorithms 'ppo'" in out.stderr
     out = _run("--eval-every", "3", "--episodes-per-poll", "2", "--outdir", str(tmp_path))
     assert out.returncode == 2 and "--eval-every 3" in out.stderr
+    out = _run("--checkpoint-every", "-1", "--outdir", str(tmp_path))
+    assert out.returncode == 2 and "--checkpoint-every -1" in out.stderr
