@@ -341,6 +341,7 @@ class SkirmishCore:
             + (n * self.n_actions if scenario.state_last_action else 0)
         )
         self._build_constants()
+        self._obs_layout = self.observation_entities()
         self._allocate()
         if compile:
             # fullgraph: a graph break would silently fall back to many small eager ops. Small
@@ -899,12 +900,19 @@ class SkirmishCore:
         # The observation, written block by block into one units-first buffer [N, F, B] and turned
         # batch-first once; every feature of a unit that is not seen (or of a dead observer) is 0.
         # Features are those of SMAC, at the offsets of observation_entities() (see the class doc).
-        m, t = self.n_enemies, self.n_types
+        t, layout = self.n_types, self._obs_layout
+
+        def block(name: str) -> torch.Tensor:  # [N, count, size, B], a view of obs
+            slots = layout[name]
+            return obs[:, slots.start : slots.start + slots.count * slots.size].unflatten(
+                1, (slots.count, slots.size)
+            )
+
         obs = x.new_empty(n, self.obs_size, x.shape[1])
-        obs[:, :4] = can_move
+        block("moves")[:, 0] = can_move  # [N, 4, B]
         se = seen_e.float()
         near = se / SIGHT_RANGE
-        enemy = obs[:, 4 : 4 + m * (6 + t)].unflatten(1, (m, 6 + t))  # [N, M, 6 + T, B]
+        enemy = block("enemies")  # [N, M, 6 + T, B]
         enemy[:, :, 0] = attackable
         enemy[:, :, 1] = d_e * near
         enemy[:, :, 2] = dx[:n, n:] * near
@@ -918,9 +926,7 @@ class SkirmishCore:
             d_a = _norm(rel_x, rel_y)
             sa = (al.unsqueeze(1) & alive[others] & (d_a < SIGHT_RANGE)).float()
             near = sa / SIGHT_RANGE
-            size = 6 + t + (self.n_actions if self.scenario.obs_last_action else 0)
-            start = 4 + m * (6 + t)
-            ally = obs[:, start : start + (n - 1) * size].unflatten(1, (n - 1, size))  # [N, N - 1, size, B]
+            ally = block("allies")  # [N, N - 1, 6 + T (+ A), B]
             ally[:, :, 0] = sa
             ally[:, :, 1] = d_a * near
             ally[:, :, 2] = rel_x * near
@@ -930,7 +936,7 @@ class SkirmishCore:
             ally[:, :, 6 : 6 + t] = col.onehot[others] * sa.unsqueeze(2)
             if self.scenario.obs_last_action:
                 ally[:, :, 6 + t :] = last_action.permute(1, 2, 0)[others] * sa.unsqueeze(2)
-        own = obs[:, self.obs_size - (2 + t) :]
+        own = block("self")[:, 0]  # [N, 2 + T, B]
         own[:, 0] = hpf[:n] * alf
         own[:, 1] = shf[:n] * alf
         own[:, 2:] = onehot[:n] * alf.unsqueeze(1)
