@@ -149,7 +149,10 @@ class Config:
     anchor: bool = True  # run the TorchRL anchor on every held-out setting
     anchor_frames: int = 1600  # the anchor's training frames (multiples of its 800-frame poll)
     anchor_eval_every_frames: int = 800
-    checkpoint_every: int = 8  # battles between the checkpoints of every training run
+    # battles between the checkpoints of every training run (0: every --eval-every). A checkpoint
+    # holds the replay (about 0.9 GB once 2000 battles are in it), so a short interval at a
+    # learning budget costs more than the training.
+    checkpoint_every: int = 0
     bootstrap_resamples: int = 10_000
     outdir: str = "runs/c3f_skirmish"
     threads: int = 1  # torch intra-op threads
@@ -170,7 +173,6 @@ PAPER = dict(
     meta_batch_episodes=16,
     anchor_frames=280_000,
     anchor_eval_every_frames=40_000,
-    checkpoint_every=200,
 )
 
 #: The anchor's settings: the issue's, fixed (only its budget is a flag).
@@ -223,12 +225,15 @@ def parse_config(argv: list[str] | None = None) -> Config:
         "fine_tune_eps_anneal_steps",
         "anchor_frames",
         "anchor_eval_every_frames",
-        "checkpoint_every",
         "bootstrap_resamples",
         "threads",
     )
     if cfg.episode_limit < 0:
         parser.error(f"--episode-limit {cfg.episode_limit}; expected an int >= 0 (0: the settings' own)")
+    if cfg.checkpoint_every < 0:
+        parser.error(
+            f"--checkpoint-every {cfg.checkpoint_every}; expected an int >= 0 (0: every --eval-every)"
+        )
     require_multiples(
         parser, cfg, "episodes_per_poll", "meta_train_episodes", "meta_test_episodes", "eval_every"
     )
@@ -373,7 +378,7 @@ def make_learner(cfg: Config, sequence: str, seed: int, algorithm: str) -> MetaL
         # figure are played by evaluate_params on the parameters it saves at every evaluation
         eval_episodes=1,
         fine_tune_algorithm=make_method_algorithm(cfg, algorithm, fine_tune=True),
-        checkpoint_every=cfg.checkpoint_every,
+        checkpoint_every=cfg.checkpoint_every or cfg.eval_every,
         seed=seed,
         workdir=run_dir(cfg) / _folder(sequence) / algorithm / f"seed{seed}",
     )

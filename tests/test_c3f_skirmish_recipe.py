@@ -166,6 +166,7 @@ def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
         (["--eval-every", "16", "--meta-test-episodes", "24"], "--eval-every 16; expected a divisor"),
         (["--meta-batch-episodes", "9"], "--meta-batch-episodes 9; expected at most half"),
         (["--episode-limit", "-1"], "--episode-limit -1; expected an int >= 0"),
+        (["--checkpoint-every", "-1"], "--checkpoint-every -1; expected an int >= 0"),
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in [0, 1]"),
         (
             ["--methods", "none", "--no-anchor"],
@@ -197,3 +198,13 @@ def test_the_methods_runs_and_the_anchors_are_kept_apart():
     assert recipe.anchor_dir(base) != recipe.anchor_dir(with_anchor)
     assert recipe.anchor_dir(base) == recipe.anchor_dir(other_training)
     assert recipe.anchor_dir(base) != recipe.anchor_dir(recipe.parse_config(["--eval-battles", "4"]))
+
+
+def test_runs_checkpoint_at_every_evaluation_unless_told_otherwise():
+    """A checkpoint holds the replay: by default every run writes one per --eval-every battles,
+    and the interval, which changes no result, leaves the run folder where it is."""
+    default = recipe.parse_config(["--eval-every", "16"])
+    told = recipe.parse_config(["--eval-every", "16", "--checkpoint-every", "2"])
+    assert recipe.make_learner(default, recipe.EASIEST, 0, "dcg").checkpoint_every == 16
+    assert recipe.make_learner(told, recipe.EASIEST, 0, "dcg").checkpoint_every == 2
+    assert recipe.run_dir(default) == recipe.run_dir(told)
