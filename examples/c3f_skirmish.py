@@ -17,6 +17,11 @@ every seed and method (``--methods``, :data:`METHODS`):
   replay, epsilon 1 -> 0.05 over 50k frames, reward / 5) trained from scratch on the held-out
   setting for ``--anchor-frames``: what TorchRL's own components reach on the same battles.
 
+Every training run and fine-tuning uses the skirmish trainer settings
+(``c3f.meta.presets.skirmish_trainer_config``: 8 battles per poll, four gradient steps per battle
+on batches of 8 whole battles from a replay of 2000, the reward / 5, Polyak targets) unless a flag
+says otherwise.
+
 Every policy is evaluated greedily on the same ``--eval-battles`` fixed battles of the held-out
 setting (seeds 10000, 10001, ...) before fine-tuning and every ``--eval-every`` fine-tuning
 battles: the win rate and the allied health lost (the paper's "alliance loss", 0 = no health lost,
@@ -51,7 +56,7 @@ Outputs, under ``--outdir``:
 
 The default is a QUICK configuration (``symmetric:2s3z_vs_2s3z``, C3F and QMIX, 2 seeds, 16 battles
 per phase, hidden 16, 8 evaluation battles, a 1,600-frame anchor): a smoke test of the whole
-protocol, not a result (4 min 49 s on the 2 CPU cores with two other runs beside it; untrained
+protocol, not a result (6 min 51 s on the 2 CPU cores with two other runs beside it; untrained
 battles run to their 120-step limit). ``--paper`` switches to a paper-scale
 budget (the paper does not give its SMAC budget): 1,000 battles per meta-training setting, 3,000
 fine-tuning battles (about 200k frames, the anchor's budget for a win rate of about 0.7 in the
@@ -108,6 +113,8 @@ METHODS: dict[str, Method] = {
 ANCHOR = "anchor"
 #: The evaluation battles are seeded EVAL_SEED, EVAL_SEED + 1, ... (disjoint from training's).
 EVAL_SEED = 10_000
+#: The chosen trainer settings, whose values are the defaults of the training flags below.
+TRAINER = skirmish_trainer_config()
 #: The easiest setting, where the learning check runs.
 EASIEST = "symmetric:2s3z_vs_2s3z"
 #: A method learned when the lower end of the 95 % interval of (final - untrained) win rate is at
@@ -134,12 +141,14 @@ class Config:
     eval_battles: int = 8  # fixed battles per evaluation
     hidden_size: int = 16  # GRU size of every algorithm's agents
     episode_limit: int = 0  # battle length override for every setting (0: the settings' own, 120 steps)
-    batch_episodes: int = 8  # battles per gradient step
+    batch_episodes: int = TRAINER.batch_episodes  # battles per gradient step
     meta_batch_episodes: int = 4  # battles of each MAML support and query batch
-    buffer_episodes: int = 2000  # replay capacity in battles
-    episodes_per_poll: int = 8  # battles collected at once (one batched env); divides every count
-    updates_per_episode: int = 1  # gradient steps per collected battle
-    eps_anneal_steps: int = 50_000  # env steps of the linear epsilon schedule, 1 -> 0.05
+    buffer_episodes: int = TRAINER.buffer_episodes  # replay capacity in battles
+    # battles collected at once (one batched env); divides every count
+    episodes_per_poll: int = TRAINER.episodes_per_poll
+    updates_per_episode: int = TRAINER.updates_per_episode  # gradient steps per collected battle
+    # env steps of the linear epsilon schedule, 1 -> 0.05
+    eps_anneal_steps: int = skirmish_q_learning_settings()["eps_anneal_steps"]
     fine_tune_eps_start: float = 0.3  # every method's fine-tuning starts from this epsilon ...
     fine_tune_eps_anneal_steps: int = 20_000  # ... and anneals it to 0.05 over this many env steps
     # The meta-update rates of the navigation recipe (chosen there; not tuned on the battles).
@@ -169,7 +178,6 @@ PAPER = dict(
     eval_every=200,
     eval_battles=32,
     hidden_size=64,
-    batch_episodes=32,
     meta_batch_episodes=16,
     anchor_frames=280_000,
     anchor_eval_every_frames=40_000,

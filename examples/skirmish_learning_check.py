@@ -9,14 +9,15 @@ on the same battles are the untrained network (episode 0) and the scripted polic
 
 Settings: Adam 5e-4, Polyak targets (tau 0.005), gradient clip 10, epsilon 1 -> 0.05 over
 ``--eps-anneal-steps``, whole episodes in the replay, the learning reward divided by 5 (as the
-TorchRL anchor of issue 12 does). Reruns resume: every run is checkpointed, and every evaluation is
-saved as it is made.
+TorchRL anchor of issue 12 does); four gradient steps per collected battle on batches of 8 whole
+battles (``c3f.meta.presets.skirmish_trainer_config``, which says why). Reruns resume: every run
+is checkpointed, and every evaluation is saved as it is made.
 
 Outputs under ``--outdir``: ``learning_check.csv`` (one row per algorithm, seed and evaluation) and
 ``learning_check.md`` (the win rate per evaluation, mean over seeds, with the references).
 
 Run:
-    python examples/skirmish_learning_check.py [--algorithms qmix,dcg,dicg] [--seeds 0,1] [--episodes 800]
+    python examples/skirmish_learning_check.py [--algorithms qmix,dcg,dicg] [--seeds 0,1] [--episodes 1600]
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ from c3f.meta import SubTaskTrainer, greedy_episodes
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config
 
 EVAL_SEED = 10_000
+#: The chosen trainer settings, whose values are the defaults of the flags below.
+TRAINER = skirmish_trainer_config()
 
 
 @dataclass
@@ -50,15 +53,15 @@ class Config:
     task: str = "2s3z_vs_2s3z"
     algorithms: str = "qmix,dcg,dicg"
     seeds: str = "0"
-    episodes: int = 400
-    eval_every: int = 80
+    episodes: int = 1600
+    eval_every: int = 200
     eval_battles: int = 32
     hidden_size: int = 64
-    batch_episodes: int = 32
-    buffer_episodes: int = 2000
-    episodes_per_poll: int = 8
-    updates_per_episode: int = 1
-    eps_anneal_steps: int = 20_000
+    batch_episodes: int = TRAINER.batch_episodes
+    buffer_episodes: int = TRAINER.buffer_episodes
+    episodes_per_poll: int = TRAINER.episodes_per_poll
+    updates_per_episode: int = TRAINER.updates_per_episode
+    eps_anneal_steps: int = skirmish_q_learning_settings()["eps_anneal_steps"]
     # Episodes between a run's checkpoints (0: at every evaluation). A checkpoint holds the replay
     # (about 0.9 GB for 2000 battles of 2s3z): the trainer's default, every 10 episodes, cost
     # more time than the training once the replay had filled.

@@ -16,11 +16,12 @@ recipe = importlib.util.module_from_spec(SPEC)
 sys.modules["c3f_skirmish"] = recipe  # dataclasses look their module up there
 SPEC.loader.exec_module(recipe)
 
+# one gradient step per battle, not the default four: the mechanics, at a quarter of the cost
 TINY = [
     *("--seeds", "0", "--meta-train-episodes", "4", "--meta-test-episodes", "4", "--eval-every", "2"),
     *("--episode-limit", "15", "--eval-battles", "3", "--hidden-size", "8", "--batch-episodes", "2"),
     *("--meta-batch-episodes", "2", "--episodes-per-poll", "2", "--anchor-frames", "800"),
-    *("--anchor-eval-every-frames", "800", "--bootstrap-resamples", "200"),
+    *("--anchor-eval-every-frames", "800", "--bootstrap-resamples", "200", "--updates-per-episode", "1"),
 ]
 
 

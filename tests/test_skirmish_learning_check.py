@@ -6,9 +6,11 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# one gradient step per battle, not the default four: the mechanics, at a quarter of the cost
 TINY = [
     *("--algorithms", "dicg", "--episodes", "8", "--eval-every", "4", "--eval-battles", "3"),
     *("--hidden-size", "8", "--batch-episodes", "2", "--episodes-per-poll", "4", "--eps-anneal-steps", "200"),
+    *("--updates-per-episode", "1"),
 ]
 
 

@@ -90,20 +90,27 @@ def navigation_dcg_config(**overrides: Any) -> DCGConfig:
 
 def skirmish_trainer_config(**overrides: Any) -> TrainerConfig:
     """The trainer settings for the skirmish battles: the anchor's learning signal (the env's
-    reward / 5) and target (Polyak, tau 0.005); 8 battles per poll (one batched env), one gradient
-    step per battle on batches of 32 whole battles from a replay of 2000. ``overrides`` replace any
+    reward / 5) and target (Polyak, tau 0.005); 8 battles per poll (one batched env), four gradient
+    steps per battle on batches of 8 whole battles from a replay of 2000. ``overrides`` replace any
     :class:`~c3f.meta.TrainerConfig` field.
 
+    Four steps on 8 battles, not one on 32 (the same replay ratio, about 32 sampled transitions per
+    collected one): with one step per battle, DCG and QMIX mostly never won within 1600 battles on
+    2s3z_vs_2s3z, with four they reach the anchor's win rate at its frames
+    (``docs/skirmish/learning_check_steps.md``). The anchor makes about three steps per battle.
+
     Examples:
-        >>> cfg = skirmish_trainer_config(batch_episodes=8)
-        >>> cfg.reward_scale, cfg.polyak_tau, cfg.batch_episodes
-        (0.2, 0.005, 8)
+        >>> cfg = skirmish_trainer_config()
+        >>> cfg.reward_scale, cfg.polyak_tau, cfg.updates_per_episode, cfg.batch_episodes
+        (0.2, 0.005, 4, 8)
+        >>> skirmish_trainer_config(batch_episodes=32).batch_episodes
+        32
     """
     chosen: dict[str, Any] = dict(
         reward_scale=0.2,
         episodes_per_poll=8,
-        updates_per_episode=1,
-        batch_episodes=32,
+        updates_per_episode=4,
+        batch_episodes=8,
         buffer_episodes=2000,
         target_update="polyak",
         polyak_tau=0.005,
