@@ -11,7 +11,10 @@ Columns: the core eager and with ``compile=True`` (one compiled graph per step, 
 the timing starts), the TorchRL env on both, and JaxMARL's SMAX (``HeuristicEnemySMAX`` on 2s3z,
 random valid actions, ``jit(vmap(step))``: one call per step as an env is driven, and 50 steps
 per call under ``lax.scan``), measured in the same run by ``--smax-python`` (an interpreter with
-``pip install jaxmarl``; default: this one), or "n/a" where jaxmarl does not import.
+``pip install jaxmarl``; default: this one), or "n/a" where jaxmarl does not import. "Parallel Wx
+comp": TorchRL's ``ParallelEnv`` of ``--workers`` processes of B / W battles each, one thread and
+the compiled core per worker, the actions drawn in the parent (how a TorchRL user spreads B battles
+over the cores; "n/a" where W does not divide B).
 
 Usage::
 
@@ -33,9 +36,11 @@ import os
 import subprocess
 import sys
 import time
+from functools import partial
 
 import torch
 from common import machine_description
+from torchrl.envs import ParallelEnv
 
 from c3f.envs.skirmish import SkirmishCore, SkirmishEnv, SkirmishScenario
 
@@ -81,6 +86,32 @@ def bench_torchrl(
             _, td = env.step_and_maybe_reset(td)
 
     return _timed(run, batch_size, device, seconds, scenario.episode_limit)
+
+
+def _worker_env(scenario: SkirmishScenario, batch_size: int, threads: int, compile: bool) -> SkirmishEnv:
+    torch.set_num_threads(threads)  # in the worker process: each worker its own share of the cores
+    return SkirmishEnv(scenario, batch_size=[batch_size], compile_core=compile)
+
+
+def bench_parallel(
+    scenario: SkirmishScenario, batch_size: int, workers: int, seconds: float, compile: bool = True
+) -> float:
+    """TorchRL's ``ParallelEnv`` of ``workers`` processes, each a ``SkirmishEnv`` of
+    ``batch_size / workers`` battles on one thread: how a TorchRL user puts B battles on several
+    cores. The random actions are drawn in the parent, as a collector's policy would act there."""
+    env = ParallelEnv(workers, partial(_worker_env, scenario, batch_size // workers, 1, compile))
+    try:
+        td = env.reset()
+
+        def run(steps: int) -> None:
+            nonlocal td
+            for _ in range(steps):
+                td.set(("agents", "action"), _random_valid(td.get(("agents", "action_mask"))))
+                _, td = env.step_and_maybe_reset(td)
+
+        return _timed(run, batch_size, torch.device("cpu"), seconds, scenario.episode_limit)
+    finally:
+        env.close()
 
 
 # Run by --smax-python: env-steps/s of SMAX 2s3z at each B given in argv, one jitted call per step
@@ -205,6 +236,12 @@ def main() -> None:
     parser.add_argument("--smax-python", default=sys.executable, help="an interpreter with jaxmarl")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled columns")
     parser.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="processes of the ParallelEnv column (one thread each, B / workers battles each; 0: skip)",
+    )
+    parser.add_argument(
         "--baseline",
         metavar="DIR",
         help="a c3f source tree of another revision (e.g. from `git worktree add`): its core, eager "
@@ -223,7 +260,11 @@ def main() -> None:
         f"SMAX 2s3z via {args.smax_python}: {'measured' if smax else 'n/a (jaxmarl does not import there)'}"
     )
     baseline = bench_baseline(args.baseline, args) if args.baseline else {}
+    if args.workers < 0:
+        parser.error(f"--workers {args.workers}; expected an int >= 0 (0: no ParallelEnv column)")
     header = ("core", "core compiled", "TorchRL", "TorchRL compiled", "SMAX per step", "SMAX scan 50")
+    if args.workers:
+        header += (f"Parallel {args.workers}x comp",)
     if baseline:
         header += ("baseline core", "baseline compiled")
     print(f"{'substeps':>8} {'B':>6} " + " ".join(f"{h:>16}" for h in header))
@@ -238,6 +279,10 @@ def main() -> None:
                 math.nan if args.no_compile else bench_torchrl(scenario, b, device, args.seconds, True)
             )
             row += smax.get(b, [math.nan, math.nan])
+            if args.workers:
+                # whole battles per worker, on the CPU, and compiled (the eager core is slower)
+                fits = device.type == "cpu" and b % args.workers == 0 and not args.no_compile
+                row.append(bench_parallel(scenario, b, args.workers, args.seconds) if fits else math.nan)
             if baseline:
                 row += baseline[(scenario.substeps, b)]
             cells = " ".join("n/a".rjust(16) if math.isnan(v) else f"{v:>16,.0f}" for v in row)
