@@ -64,10 +64,12 @@ from c3f.meta.training import (
     derive_seed,
     episode_collector,
     episode_seed,
+    load_replay_state,
     make_target_updater,
     make_task_envs,
     replay_buffer,
     replay_item,
+    replay_state,
     run_fingerprint,
     task_list,
 )
@@ -252,7 +254,7 @@ class PopulationTrainer:
             learner.load_state(state["learner"])
             policy.epsilon.copy_(state["epsilon"])
             for buffer, buffer_state in zip(buffers, state["replay_buffers"], strict=True):
-                buffer.load_state_dict(buffer_state)
+                load_replay_state(buffer, buffer_state)
             for g, g_state in zip(generators, state["generators"], strict=True):
                 g.set_state(g_state)
             metrics = [[dict(m) for m in rows] for rows in state["episode_metrics"]]
@@ -311,7 +313,7 @@ class PopulationTrainer:
                             "episode": done,
                             "learner": learner.state(),
                             "epsilon": policy.epsilon.clone(),
-                            "replay_buffers": [b.state_dict() for b in buffers],
+                            "replay_buffers": [replay_state(b) for b in buffers],
                             "generators": [g.get_state() for g in generators],
                             "episode_metrics": metrics,
                         },

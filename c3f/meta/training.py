@@ -266,6 +266,60 @@ def replay_buffer(config: TrainerConfig, generator: torch.Generator | None = Non
     )
 
 
+def replay_state(buffer: TensorDictReplayBuffer) -> dict:
+    """``buffer.state_dict()`` with only the stored episodes: a replay that has not filled yet is
+    saved at its size, not at its capacity (2000 skirmish battles of capacity are about 1 GB; a
+    checkpoint after 16 of them held it all). :func:`load_replay_state` restores it exactly."""
+    state = buffer.state_dict()
+    storage, capacity = state["_storage"], buffer.storage.max_size
+    n = storage["_len"]
+    if storage.get("initialized") and n < capacity:
+        # clone: saving a view of the first rows would write the whole underlying storage
+        storage["_storage"] = _resized_rows(storage["_storage"], capacity, n, lambda t: t[:n].clone())
+    return state
+
+
+def load_replay_state(buffer: TensorDictReplayBuffer, state: dict) -> None:
+    """Loads a :func:`replay_state` (or a whole ``state_dict()``) into ``buffer``, its storage back
+    at ``buffer``'s capacity: the stored episodes at the same rows, zeros after them (never
+    sampled: the sampler draws from the first ``len(buffer)`` rows)."""
+    storage, capacity = state["_storage"], buffer.storage.max_size
+    n = storage["_len"]
+    rows = storage.get("_storage")
+    if storage.get("initialized") and n < capacity and _row_count(rows) == n:
+
+        def pad(t: torch.Tensor) -> torch.Tensor:
+            return torch.cat([t, t.new_zeros(capacity - n, *t.shape[1:])])
+
+        storage = {**storage, "_storage": _resized_rows(rows, n, capacity, pad)}
+        state = {**state, "_storage": storage}
+    buffer.load_state_dict(state)
+
+
+def _row_count(rows: Mapping) -> int | None:
+    """The leading size of a storage's state-dict entries (its rows), None if they disagree."""
+    counts = {v.shape[0] for v in rows.values() if isinstance(v, torch.Tensor) and v.ndim}
+    return counts.pop() if len(counts) == 1 else None
+
+
+def _resized_rows(rows: Mapping, old: int, new: int, resize: Callable) -> Mapping:
+    """A TensorDict state dict (a flat ``OrderedDict`` whose ``_metadata`` holds the batch sizes)
+    with every entry of ``old`` rows resized to ``new`` by ``resize``, batch sizes to match."""
+    out = type(rows)(
+        (key, resize(v) if isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == old else v)
+        for key, v in rows.items()
+    )
+    metadata = getattr(rows, "_metadata", None)
+    if metadata is not None:
+        out._metadata = type(metadata)(
+            (key, {**meta, "batch_size": torch.Size([new, *meta["batch_size"][1:]])})
+            if len(meta.get("batch_size", ())) and meta["batch_size"][0] == old
+            else (key, meta)
+            for key, meta in metadata.items()
+        )
+    return out
+
+
 def replay_item(
     episode: TensorDictBase, parts: Components, config: TrainerConfig, gamma: float, pad_to: int
 ) -> TensorDictBase:
@@ -621,7 +675,7 @@ class SubTaskTrainer:
             if parts.exploration is None
             else parts.exploration.eps.detach().clone(),
             "target_updater_counter": int(getattr(target_updater, "counter", 0)),
-            "replay_buffer": buffer.state_dict(),
+            "replay_buffer": replay_state(buffer),
             "rng_state": torch.random.get_rng_state(),
             "episode_returns": [m["return"] for m in metrics],
             "episode_metrics": [dict(m) for m in metrics],
@@ -641,7 +695,7 @@ class SubTaskTrainer:
             parts.exploration.eps.copy_(state["epsilon"])
         if isinstance(target_updater, HardUpdate):
             target_updater.counter = state["target_updater_counter"]
-        buffer.load_state_dict(state["replay_buffer"])
+        load_replay_state(buffer, state["replay_buffer"])
         torch.random.set_rng_state(state["rng_state"])
         return int(state["episode"]), [dict(m) for m in state["episode_metrics"]]
 

@@ -15,6 +15,7 @@ from c3f.algorithms import DCG, DCGConfig
 from c3f.checkpoint import read_checkpoint
 from c3f.envs import make_task
 from c3f.meta import RunResult, SubTaskTrainer, TrainerConfig, episode_seed
+from c3f.meta.training import load_replay_state, replay_buffer, replay_state
 from c3f.testing import RecordingDCG, params_equal
 
 TINY = {"hidden_size": 8, "eps_anneal_steps": 50}  # the algorithm's
@@ -264,6 +265,46 @@ def test_resume_in_process_matches_uninterrupted(tmp_path):
     ).run()
     assert params_equal(full.params, resumed.params)
     assert full.episode_returns == resumed.episode_returns
+
+
+def _episodes(first: int, k: int) -> TensorDict:
+    values = torch.arange(first, first + k, dtype=torch.float32)
+    return TensorDict({"obs": values[:, None].expand(k, 3).clone(), "done": values[:, None] > 4}, [k])
+
+
+@pytest.mark.parametrize("stored", [3, 5])  # not yet full, and full (saved whole)
+def test_a_replay_is_saved_with_its_stored_episodes_and_loads_back_at_its_capacity(stored):
+    config = TrainerConfig(batch_episodes=2, buffer_episodes=5)
+    original = replay_buffer(config)
+    original.extend(_episodes(0, stored))
+    state = replay_state(original)
+    rows = state["_storage"]["_storage"]
+    assert {key: value.shape[0] for key, value in rows.items()} == dict.fromkeys(rows, stored)
+    loaded = replay_buffer(config)
+    load_replay_state(loaded, state)
+    assert len(loaded) == stored and loaded.storage._storage.shape == (5,)
+    assert (loaded.storage._storage[:stored] == original.storage._storage[:stored]).all()
+    # both go on the same way: the next episodes land at the same rows (wrapping round)
+    for buffer in (original, loaded):
+        buffer.extend(_episodes(10, 4))
+    assert (loaded.storage._storage == original.storage._storage).all()
+
+
+def test_a_checkpoint_holds_the_stored_episodes_not_the_replay_capacity(tmp_path):
+    """A replay that has not filled is saved at its size (a 2000-battle skirmish replay is about
+    1 GB of rows): the checkpoint of a run with room for 600 episodes is that of one with room
+    for 6, give or take the bytes of the numbers."""
+    sizes = {}
+    for capacity in (6, 600):
+        path = tmp_path / f"run{capacity}.pt"
+        config = _config(buffer_episodes=capacity)
+        SubTaskTrainer(
+            _nav(), _dcg(), config, episodes=2, seed=0, checkpoint_path=path, checkpoint_every=2
+        ).run()
+        sizes[capacity] = path.stat().st_size
+        rows = read_checkpoint(path)["replay_buffer"]["_storage"]["_storage"]
+        assert {value.shape[0] for value in rows.values()} == {2}
+    assert sizes[600] < 1.1 * sizes[6]
 
 
 def test_reward_scaling_changes_the_learning_signal_not_the_recorded_returns():
