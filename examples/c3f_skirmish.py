@@ -56,7 +56,7 @@ Outputs, under ``--outdir``:
 
 The default is a QUICK configuration (``symmetric:2s3z_vs_2s3z``, C3F and QMIX, 2 seeds, 16 battles
 per phase, hidden 16, 8 evaluation battles, a 1,600-frame anchor): a smoke test of the whole
-protocol, not a result (6 min 51 s on the 2 CPU cores with two other runs beside it; untrained
+protocol, not a result (2 min 44 s on the 2 CPU cores with two other runs beside it; untrained
 battles run to their 120-step limit). ``--paper`` switches to a paper-scale
 budget (the paper does not give its SMAC budget): 1,000 battles per meta-training setting, 3,000
 fine-tuning battles (about 200k frames, the anchor's budget for a win rate of about 0.7 in the
