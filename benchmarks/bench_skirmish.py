@@ -77,6 +77,11 @@ def bench_torchrl(
     scenario: SkirmishScenario, batch_size: int, device: torch.device, seconds: float, compile: bool = False
 ) -> float:
     env = SkirmishEnv(scenario, batch_size=[batch_size], device=device, compile_core=compile)
+    return _timed_env(env, batch_size, device, seconds, scenario.episode_limit)
+
+
+def _timed_env(env, batch_size: int, device: torch.device, seconds: float, warmup_steps: int) -> float:
+    """:func:`_timed` of a TorchRL env driven as a collector drives it (``step_and_maybe_reset``)."""
     td = env.reset()
 
     def run(steps: int) -> None:
@@ -85,7 +90,7 @@ def bench_torchrl(
             td.set(("agents", "action"), _random_valid(td.get(("agents", "action_mask"))))
             _, td = env.step_and_maybe_reset(td)
 
-    return _timed(run, batch_size, device, seconds, scenario.episode_limit)
+    return _timed(run, batch_size, device, seconds, warmup_steps)
 
 
 def _worker_env(scenario: SkirmishScenario, batch_size: int, threads: int, compile: bool) -> SkirmishEnv:
@@ -101,15 +106,7 @@ def bench_parallel(
     cores. The random actions are drawn in the parent, as a collector's policy would act there."""
     env = ParallelEnv(workers, partial(_worker_env, scenario, batch_size // workers, 1, compile))
     try:
-        td = env.reset()
-
-        def run(steps: int) -> None:
-            nonlocal td
-            for _ in range(steps):
-                td.set(("agents", "action"), _random_valid(td.get(("agents", "action_mask"))))
-                _, td = env.step_and_maybe_reset(td)
-
-        return _timed(run, batch_size, torch.device("cpu"), seconds, scenario.episode_limit)
+        return _timed_env(env, batch_size, torch.device("cpu"), seconds, scenario.episode_limit)
     finally:
         env.close()
 
