@@ -104,11 +104,15 @@ def bench_parallel(
     """TorchRL's ``ParallelEnv`` of ``workers`` processes, each a ``SkirmishEnv`` of
     ``batch_size / workers`` battles on one thread: how a TorchRL user puts B battles on several
     cores. The random actions are drawn in the parent, as a collector's policy would act there."""
+    threads = torch.get_num_threads()
     env = ParallelEnv(workers, partial(_worker_env, scenario, batch_size // workers, 1, compile))
     try:
         return _timed_env(env, batch_size, torch.device("cpu"), seconds, scenario.episode_limit)
     finally:
         env.close()
+        # ParallelEnv takes threads from the parent when it starts and gives back its own guess
+        # when it closes: the next rows' columns must run at --threads again
+        torch.set_num_threads(threads)
 
 
 # Run by --smax-python: env-steps/s of SMAX 2s3z at each B given in argv, one jitted call per step

@@ -269,7 +269,10 @@ def replay_buffer(config: TrainerConfig, generator: torch.Generator | None = Non
 def replay_state(buffer: TensorDictReplayBuffer) -> dict:
     """``buffer.state_dict()`` with only the stored episodes: a replay that has not filled yet is
     saved at its size, not at its capacity (2000 skirmish battles of capacity are about 1 GB; a
-    checkpoint after 16 of them held it all). :func:`load_replay_state` restores it exactly."""
+    checkpoint after 16 of them held it all). Once it has filled it is saved whole, at that size
+    again. Read it back with :func:`load_replay_state`, which restores it exactly; a plain
+    ``buffer.load_state_dict`` would leave a storage of the stored rows only, and the next
+    ``extend`` would write past its end."""
     state = buffer.state_dict()
     storage, capacity = state["_storage"], buffer.storage.max_size
     n = storage["_len"]
@@ -286,6 +289,15 @@ def load_replay_state(buffer: TensorDictReplayBuffer, state: dict) -> None:
     storage, capacity = state["_storage"], buffer.storage.max_size
     n = storage["_len"]
     rows = storage.get("_storage")
+    if storage.get("initialized"):
+        # a replay of another capacity (whose rows would not fit, or would leave a gap) is refused
+        check(
+            "replay state's rows",
+            _row_count(rows),
+            _row_count(rows) in (n, capacity) and n <= capacity,
+            f"{n} (the stored episodes) or {capacity} (this replay's capacity), with at most "
+            f"{capacity} stored; was it saved from a replay of another capacity?",
+        )
     if storage.get("initialized") and n < capacity and _row_count(rows) == n:
 
         def pad(t: torch.Tensor) -> torch.Tensor:

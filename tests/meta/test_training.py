@@ -272,22 +272,46 @@ def _episodes(first: int, k: int) -> TensorDict:
     return TensorDict({"obs": values[:, None].expand(k, 3).clone(), "done": values[:, None] > 4}, [k])
 
 
-@pytest.mark.parametrize("stored", [3, 5])  # not yet full, and full (saved whole)
-def test_a_replay_is_saved_with_its_stored_episodes_and_loads_back_at_its_capacity(stored):
+# not yet full; full; wrapped round (the write cursor at 2, saved whole)
+@pytest.mark.parametrize("written", [3, 5, 7])
+def test_a_replay_is_saved_with_its_stored_episodes_and_loads_back_at_its_capacity(written):
     config = TrainerConfig(batch_episodes=2, buffer_episodes=5)
     original = replay_buffer(config)
-    original.extend(_episodes(0, stored))
+    original.extend(_episodes(0, written))
+    stored = min(written, 5)
     state = replay_state(original)
     rows = state["_storage"]["_storage"]
     assert {key: value.shape[0] for key, value in rows.items()} == dict.fromkeys(rows, stored)
+    assert rows._metadata[""]["batch_size"] == torch.Size([stored])  # a TensorDict of those rows
     loaded = replay_buffer(config)
     load_replay_state(loaded, state)
     assert len(loaded) == stored and loaded.storage._storage.shape == (5,)
+    assert (
+        loaded._writer.state_dict()
+        == original._writer.state_dict()
+        == {
+            "_cursor": written % 5,
+            "_write_count": written,
+        }
+    )
+    # (rows after the stored ones: zeros here, never-written memory there; neither is ever sampled)
     assert (loaded.storage._storage[:stored] == original.storage._storage[:stored]).all()
     # both go on the same way: the next episodes land at the same rows (wrapping round)
     for buffer in (original, loaded):
         buffer.extend(_episodes(10, 4))
     assert (loaded.storage._storage == original.storage._storage).all()
+
+
+def test_a_whole_replay_state_dict_still_loads_and_one_of_another_capacity_is_refused():
+    config = TrainerConfig(batch_episodes=2, buffer_episodes=5)
+    original = replay_buffer(config)
+    original.extend(_episodes(0, 3))
+    loaded = replay_buffer(config)
+    load_replay_state(loaded, original.state_dict())  # a checkpoint written before replay_state
+    assert len(loaded) == 3 and (loaded.storage._storage[:3] == original.storage._storage[:3]).all()
+    smaller = replay_buffer(TrainerConfig(batch_episodes=2, buffer_episodes=4))
+    with pytest.raises(ValueError, match=r"replay state's rows=5; expected 3 .* or 4"):
+        load_replay_state(smaller, original.state_dict())
 
 
 def test_a_checkpoint_holds_the_stored_episodes_not_the_replay_capacity(tmp_path):
