@@ -288,23 +288,24 @@ def load_replay_state(buffer: TensorDictReplayBuffer, state: dict) -> None:
     sampled: the sampler draws from the first ``len(buffer)`` rows)."""
     storage, capacity = state["_storage"], buffer.storage.max_size
     n = storage["_len"]
-    rows = storage.get("_storage")
     if storage.get("initialized"):
+        rows = storage["_storage"]
+        saved = _row_count(rows)
         # a replay of another capacity (whose rows would not fit, or would leave a gap) is refused
         check(
             "replay state's rows",
-            _row_count(rows),
-            _row_count(rows) in (n, capacity) and n <= capacity,
+            saved,
+            saved in (n, capacity) and n <= capacity,
             f"{n} (the stored episodes) or {capacity} (this replay's capacity), with at most "
             f"{capacity} stored; was it saved from a replay of another capacity?",
         )
-    if storage.get("initialized") and n < capacity and _row_count(rows) == n:
+        if saved < capacity:  # a replay_state of a replay that had not filled
 
-        def pad(t: torch.Tensor) -> torch.Tensor:
-            return torch.cat([t, t.new_zeros(capacity - n, *t.shape[1:])])
+            def pad(t: torch.Tensor) -> torch.Tensor:
+                return torch.cat([t, t.new_zeros(capacity - n, *t.shape[1:])])
 
-        storage = {**storage, "_storage": _resized_rows(rows, n, capacity, pad)}
-        state = {**state, "_storage": storage}
+            storage = {**storage, "_storage": _resized_rows(rows, n, capacity, pad)}
+            state = {**state, "_storage": storage}
     buffer.load_state_dict(state)
 
 
