@@ -1,7 +1,6 @@
 """Smoke run of ``examples/c3f_navigation.py`` with tiny settings, in a subprocess, as a user would."""
 
 import csv
-import importlib.util
 import math
 import re
 import subprocess
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from recipe_modules import load_recipe
 
 from c3f.envs.navigation.policies import reference_returns
 from c3f.meta import PopulationMetaLearner
@@ -89,7 +89,7 @@ def test_c3f_navigation_recipe_tiny_run_writes_table_and_figures(tmp_path):
             assert lo == mean == hi  # one seed: the CI collapses
         assert float(CELL.match(row[1]).group(1)) > 0  # ACT is a positive wall time
         # normalised = (greedy - stop) / (scripted - stop), the references on the evaluation's worlds
-        recipe = _recipe()
+        recipe = load_recipe("c3f_navigation")
         cfg = recipe.parse_config(args)
         learner = recipe.make_learner(cfg, 1, 0, "dcg")
         refs = [reference_returns(learner.test_task, episodes=1, seed=s) for s in learner.eval_seeds]
@@ -155,7 +155,7 @@ def test_a_ray_address_that_does_not_answer_is_refused_before_anything_runs(tmp_
 
 
 def test_a_population_job_trains_its_seeds_together(tmp_path):
-    recipe = _recipe()
+    recipe = load_recipe("c3f_navigation")
     args = [*TINY, "--seeds", "3,5,7", "--population", "2", "--methods", "C3F,DCG-scratch,DCG-multitask"]
     cfg = recipe.parse_config([*args, "--outdir", str(tmp_path)])
     assert recipe.grid(cfg) == [(1, "dcg", (3, 5)), (1, "dcg", (7,))]
@@ -218,14 +218,6 @@ def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path
     assert {"meta_train_0", "meta_test", "transfer_train_0", "transfer_test"} <= qmix
 
 
-def _recipe():
-    spec = importlib.util.spec_from_file_location("c3f_navigation", ROOT / "examples" / "c3f_navigation.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # the recipe's dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -252,6 +244,6 @@ def _recipe():
 )
 def test_bad_flags_are_refused_with_the_flag_and_its_value(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        _recipe().parse_config(argv)
+        load_recipe("c3f_navigation").parse_config(argv)
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err

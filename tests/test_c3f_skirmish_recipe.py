@@ -2,19 +2,16 @@
 verdict against hand-made outcomes, and bad flags."""
 
 import csv
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from recipe_modules import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = importlib.util.spec_from_file_location("c3f_skirmish", ROOT / "examples" / "c3f_skirmish.py")
-recipe = importlib.util.module_from_spec(SPEC)
-sys.modules["c3f_skirmish"] = recipe  # dataclasses look their module up there
-SPEC.loader.exec_module(recipe)
+recipe = load_recipe("c3f_skirmish")
 
 # one gradient step per battle, not the default four: the mechanics, at a quarter of the cost
 TINY = [

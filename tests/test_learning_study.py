@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recipe_modules import load_recipe
 
 from c3f.algorithms import DCG
 from c3f.envs import make_task
@@ -91,17 +92,31 @@ def test_tiny_anchor_run(tmp_path):
     assert not (tmp_path / "study_trajectories.png").exists()  # only drawn for dcg
 
 
-def test_bad_flags_name_the_flag(tmp_path):
-    for args, flag in [
-        (["--methods", "dcg,ppo"], "--methods"),
-        (["--episodes", "30", "--eval-every", "20"], "--episodes"),
-        (["--episodes", "30", "--eval-every", "15"], "--eval-every"),  # not a multiple of the poll
-        (["--methods", "anchor-vdn", "--episodes", "30", "--eval-every", "10"], "--eval-every"),
-        (["--tasks", "IX"], "--tasks"),
-        (["--seeds", "-1"], "--seeds"),
-    ]:
-        result = _run(*args, "--outdir", str(tmp_path))  # a valid run must not touch runs/
-        assert result.returncode == 2 and flag in result.stderr, (args, result.stderr[-500:])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--methods", "dcg,ppo"], "--methods 'dcg,ppo'; expected comma-separated names from"),
+        (["--episodes", "30", "--eval-every", "20"], "--episodes 30; expected a multiple of --eval-every 20"),
+        # not a multiple of DCG's poll
+        (
+            ["--episodes", "30", "--eval-every", "15"],
+            "--eval-every 15; expected a multiple of DCG's episodes",
+        ),
+        # 10 episodes of 100 steps are not a whole number of the anchor's batches
+        (
+            ["--methods", "anchor-vdn", "--episodes", "30", "--eval-every", "10"],
+            "--eval-every 10: 1000 frames",
+        ),
+        (["--tasks", "IX"], "--tasks 'IX'"),
+        (["--seeds", "-1"], "--seeds '-1'; expected comma-separated ints >= 0"),
+        (["--jobs", "0"], "--jobs 0; expected an int >= 1"),
+    ],
+)
+def test_bad_flags_name_the_flag(args, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        load_recipe("learning_study").parse_config(args)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
 
 
 @pytest.mark.slow

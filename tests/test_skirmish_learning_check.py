@@ -5,6 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+from recipe_modules import load_recipe
+
 ROOT = Path(__file__).resolve().parents[1]
 # one gradient step per battle, not the default four: the mechanics, at a quarter of the cost
 TINY = [
@@ -55,10 +58,19 @@ def test_how_often_a_run_is_checkpointed_changes_nothing(tmp_path):
     assert csv_a == csv_b
 
 
-def test_bad_flags_name_the_flag(tmp_path):
-    out = _run("--algorithms", "ppo", "--outdir", str(tmp_path))
-    assert out.returncode == 2 and "--algorithms 'ppo'" in out.stderr
-    out = _run("--eval-every", "3", "--episodes-per-poll", "2", "--outdir", str(tmp_path))
-    assert out.returncode == 2 and "--eval-every 3" in out.stderr
-    out = _run("--checkpoint-every", "-1", "--outdir", str(tmp_path))
-    assert out.returncode == 2 and "--checkpoint-every -1" in out.stderr
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--algorithms", "ppo"], "--algorithms 'ppo'; expected names of"),
+        (
+            ["--eval-every", "3", "--episodes-per-poll", "2"],
+            "--eval-every 3 must be a multiple of --episodes-per-poll 2",
+        ),
+        (["--checkpoint-every", "-1"], "--checkpoint-every -1; expected an int >= 0"),
+    ],
+)
+def test_bad_flags_name_the_flag(args, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        load_recipe("skirmish_learning_check").parse_config(args)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

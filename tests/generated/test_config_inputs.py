@@ -4,15 +4,14 @@ be refused with a ``ValueError`` / ``TypeError`` (the recipe: exit 2 and a messa
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import pytest
 from bad_input_rules import expect_error_naming
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from recipe_modules import load_recipe
 
 from c3f.algorithms import ALGORITHMS, make_algorithm
 from c3f.envs import make_task, task_sequence
@@ -106,15 +105,7 @@ def test_meta_learner_refuses_generated_bad_arguments(argument, data):
     expect_error_naming(argument, lambda: MetaLearner(_sequence(), algorithm, **kwargs))
 
 
-def _recipe():
-    spec = importlib.util.spec_from_file_location("c3f_navigation", ROOT / "examples" / "c3f_navigation.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-RECIPE = _recipe()
+RECIPE = load_recipe("c3f_navigation")
 RECIPE_FLAGS = {
     "--jobs": st.one_of(st.integers(-5, 0), st.sampled_from(["x", "1.5", ""])),
     "--threads": st.one_of(st.integers(-5, 0), st.sampled_from(["x", "1.5"])),
