@@ -112,6 +112,13 @@ _FINE_SUBSTEPS = 4
 _HOLD_GIVE = 0.05
 #: ``compile=True`` compiles the whole step up to this many battles, else each tick (see __init__).
 _COMPILE_WHOLE_STEP_UP_TO = 256
+#: Inductor's options for those graphs. ``cpp_wrapper``: the generated code that allocates the
+#: graph's ~200 buffers and calls its kernels is C++, not Python. At one battle the whole step is
+#: one fused kernel of ~60 us, and the Python wrapper's allocations cost several times that
+#: (docs/skirmish.md, "The C++ wrapper": +28 % env-steps/s at B = 1, +10 % at B = 64, within noise
+#: at B = 1,024; first compilation at B = 1 175 s against 165 s). The kernels, and the results, are
+#: the same.
+_COMPILE_OPTIONS = {"cpp_wrapper": True}
 
 
 def resolve_attacks(
@@ -350,9 +357,13 @@ class SkirmishCore:
             # fuses a whole step's ticks into one slow kernel at large B (2s3z, one thread:
             # whole step 47k / 24k env-steps/s at B = 256 / 1024, tick by tick 35k / 74k).
             if self.batch_size <= _COMPILE_WHOLE_STEP_UP_TO:
-                self._advance = torch.compile(self._advance, dynamic=False, fullgraph=True)
+                self._advance = torch.compile(
+                    self._advance, dynamic=False, fullgraph=True, options=_COMPILE_OPTIONS
+                )
             else:
-                self._tick = torch.compile(self._tick, dynamic=False, fullgraph=True)
+                self._tick = torch.compile(
+                    self._tick, dynamic=False, fullgraph=True, options=_COMPILE_OPTIONS
+                )
         self.seed(seed)
         self.reset()
         # Seed again, so that the first explicit reset draws what this initial one drew (as the
