@@ -21,3 +21,14 @@ def load_recipe(name: str) -> ModuleType:
     sys.modules[name] = module  # the recipes' dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
+
+
+def refusal(name: str, argv: list[str], capsys) -> str:
+    """What the recipe ``name``'s ``parse_config(argv)`` writes to stderr as it exits with code 2
+    (argparse's usage error), given pytest's ``capsys``; fails the test if it parses."""
+    try:
+        load_recipe(name).parse_config(argv)
+    except SystemExit as exit_info:
+        assert exit_info.code == 2, exit_info.code
+        return capsys.readouterr().err
+    raise AssertionError(f"{name}.parse_config({argv!r}) accepted the flags")

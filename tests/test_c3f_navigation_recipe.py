@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from recipe_modules import load_recipe
+from recipe_modules import load_recipe, refusal
 
 from c3f.envs.navigation.policies import reference_returns
 from c3f.meta import PopulationMetaLearner
@@ -243,7 +243,4 @@ def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path
     ],
 )
 def test_bad_flags_are_refused_with_the_flag_and_its_value(argv, message, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        load_recipe("c3f_navigation").parse_config(argv)
-    assert exit_info.value.code == 2
-    assert message in capsys.readouterr().err
+    assert message in refusal("c3f_navigation", argv, capsys)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from recipe_modules import load_recipe
+from recipe_modules import load_recipe, refusal
 
 ROOT = Path(__file__).resolve().parents[1]
 recipe = load_recipe("c3f_skirmish")
@@ -173,9 +173,7 @@ def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
     ],
 )
 def test_bad_flags_are_refused_naming_them(args, message, capsys):
-    with pytest.raises(SystemExit):
-        recipe.parse_config(args)
-    assert message in capsys.readouterr().err
+    assert message in refusal("c3f_skirmish", args, capsys)
 
 
 def test_paper_switch_and_flags_beside_it():

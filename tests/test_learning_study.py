@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from recipe_modules import load_recipe
+from recipe_modules import refusal
 
 from c3f.algorithms import DCG
 from c3f.envs import make_task
@@ -113,10 +113,7 @@ def test_tiny_anchor_run(tmp_path):
     ],
 )
 def test_bad_flags_name_the_flag(args, message, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        load_recipe("learning_study").parse_config(args)
-    assert exit_info.value.code == 2
-    assert message in capsys.readouterr().err
+    assert message in refusal("learning_study", args, capsys)
 
 
 @pytest.mark.slow

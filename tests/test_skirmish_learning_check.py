@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from recipe_modules import load_recipe
+from recipe_modules import refusal
 
 ROOT = Path(__file__).resolve().parents[1]
 # one gradient step per battle, not the default four: the mechanics, at a quarter of the cost
@@ -70,7 +70,4 @@ def test_how_often_a_run_is_checkpointed_changes_nothing(tmp_path):
     ],
 )
 def test_bad_flags_name_the_flag(args, message, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        load_recipe("skirmish_learning_check").parse_config(args)
-    assert exit_info.value.code == 2
-    assert message in capsys.readouterr().err
+    assert message in refusal("skirmish_learning_check", args, capsys)
