@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import pytest
 from bad_input_rules import expect_error_naming
@@ -20,7 +19,6 @@ from c3f.meta import MetaLearner, MetaRates, TrainerConfig
 #: values no int / float / bool / choice field accepts (a bool is no count, NaN and inf no rate)
 NEVER_VALID = st.sampled_from([None, "3", [1], math.nan, math.inf, -math.inf, object()])
 NEGATIVE = st.one_of(st.integers(-(10**6), -1), st.floats(-1e6, -1e-3))
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _bad_for(field: dataclasses.Field, default, signed: bool = False) -> st.SearchStrategy:
