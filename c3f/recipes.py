@@ -1,6 +1,7 @@
 """The command line of the recipes in ``examples/``: a recipe's ``Config`` dataclass is its set of
 flags, ``--paper`` picks the paper-scale values first, and every bad value is refused by
-``parser.error`` naming the flag, its value and what was expected.
+``parser.error`` naming the flag, its value and what was expected. A flag's ``--help`` line is
+the comment its field carries in the dataclass's source, then its default (and ``--paper`` value).
 
 Examples:
     >>> import dataclasses
@@ -19,7 +20,12 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import inspect
+import io
+import textwrap
+import tokenize
 from typing import Any, TypeVar
 
 from c3f._checks import FIELD_KINDS
@@ -42,21 +48,65 @@ def parse_recipe_config(
     the defaults, and the flags given on the command line override either. Returns the parser too,
     for the recipe's own checks (:func:`require`, :func:`require_multiples`)."""
     parser = argparse.ArgumentParser(description=description)
+    comments = field_comments(config_cls)
     for field in dataclasses.fields(config_cls):
+        text = comments.get(field.name, "")
+        text += f"{' ' if text else ''}(default: {field.default!r}"
+        if field.name in paper and paper[field.name] != field.default:
+            text += f"; --paper: {paper[field.name]!r}"
+        help_text = (text + ")").replace("%", "%%")  # argparse formats help with %
         if isinstance(field.default, bool) and field.default:
             parser.add_argument(
                 f"--no-{field.name.replace('_', '-')}",
                 dest=field.name,
                 action="store_false",
                 default=argparse.SUPPRESS,
+                help=help_text,
             )
         elif isinstance(field.default, bool):
-            parser.add_argument(flag(field.name), action="store_true", default=argparse.SUPPRESS)
+            parser.add_argument(
+                flag(field.name), action="store_true", default=argparse.SUPPRESS, help=help_text
+            )
         else:
-            parser.add_argument(flag(field.name), type=type(field.default), default=argparse.SUPPRESS)
+            parser.add_argument(
+                flag(field.name), type=type(field.default), default=argparse.SUPPRESS, help=help_text
+            )
     given = vars(parser.parse_args(argv))  # only the flags on the command line
     base = config_cls(**paper) if given.get("paper") else config_cls()
     return parser, dataclasses.replace(base, **given)
+
+
+def field_comments(config_cls: type) -> dict[str, str]:
+    """The comment of each field of ``config_cls`` in its source, by field name: the comments on
+    the lines of the field's statement, or, if there are none, the block of comment lines right
+    above it. Empty when the source cannot be read (a class made in a REPL or a doctest).
+
+    A recipe documents its settings once, beside their defaults, as a reader of the file expects;
+    this makes the same words its ``--help``.
+    """
+    try:
+        source = textwrap.dedent(inspect.getsource(config_cls))
+    except (OSError, TypeError):
+        return {}
+    comments: dict[int, str] = {}  # line -> comment text, without the "#"
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            comments[token.start[0]] = token.string.lstrip("#:").strip()
+    lines = source.splitlines()
+    found: dict[str, str] = {}
+    (class_def,) = ast.parse(source).body
+    for node in class_def.body:
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        own = [comments[i] for i in range(node.lineno, node.end_lineno + 1) if i in comments]
+        if not own:  # the comment lines directly above (a line holding only a comment)
+            i = node.lineno - 1
+            while i in comments and lines[i - 1].lstrip().startswith("#"):
+                own.insert(0, comments[i])
+                i -= 1
+        if own:
+            found[node.target.id] = " ".join(own)
+    return found
 
 
 def require(parser: argparse.ArgumentParser, cfg: Any, kind: str, *names: str) -> None:

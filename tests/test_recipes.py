@@ -4,8 +4,9 @@ under the given flags, and refusals that name the flag, its value and what was e
 import dataclasses
 
 import pytest
+from recipe_modules import load_recipe
 
-from c3f.recipes import parse_recipe_config, require, require_multiples
+from c3f.recipes import field_comments, parse_recipe_config, require, require_multiples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,3 +76,48 @@ def test_require_multiples(capsys):
     with pytest.raises(SystemExit):
         require_multiples(parser, cfg, "episodes_per_poll", "episodes")
     assert "--episodes 45; expected a multiple of --episodes-per-poll 10" in capsys.readouterr().err
+
+
+@dataclasses.dataclass(frozen=True)
+class Commented:
+    # a block above the field, kept
+    # over two lines
+    above: int = 1
+    trailing: int = 2  # the comment on the field's line, 10 % of it
+    bare: int = 5
+    wrapped: tuple = (
+        3,
+        4,  # a comment inside the field's multi-line statement
+    )
+    # a comment separated from the field by a blank line is not the field's
+
+    plain: int = 4
+    paper: bool = False
+
+
+def test_field_comments_reads_each_fields_comment_from_the_source():
+    assert field_comments(Commented) == {
+        "above": "a block above the field, kept over two lines",
+        "trailing": "the comment on the field's line, 10 % of it",
+        "wrapped": "a comment inside the field's multi-line statement",
+    }
+
+
+def test_help_shows_each_fields_comment_default_and_paper_value(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_recipe_config(Commented, {"trailing": 20}, ["--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert "--trailing TRAILING the comment on the field's line, 10 % of it (default: 2; --paper: 20)" in text
+    assert "--above ABOVE a block above the field, kept over two lines (default: 1)" in text
+    assert "--plain PLAIN (default: 4)" in text
+
+
+def test_the_skirmish_recipes_help_documents_its_flags(capsys):
+    with pytest.raises(SystemExit):
+        load_recipe("c3f_skirmish").parse_config(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert (
+        "--meta-train-episodes META_TRAIN_EPISODES battles per meta-training setting (default: 16; --paper: 1000)"
+        in text
+    )
