@@ -2,9 +2,14 @@
 
 import csv
 import math
+import os
 import re
+import shutil
+import signal
+import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -142,6 +147,49 @@ def test_the_ray_backend_gives_the_local_table(tmp_path):
     assert ray.returncode == 0, ray.stderr[-3000:]
     assert "4 job(s), 2 at a time (ray backend)" in ray.stdout
     assert _table_but_act(tmp_path / "ray" / "table.csv") == _table_but_act(tmp_path / "local" / "table.csv")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+# A cluster started apart from the recipe, as the README's two lines start one, and joined with
+# --address: the head and the driver each take most of a minute to start on 2 cores.
+@pytest.mark.slow
+def test_the_ray_backend_joins_a_running_cluster_and_gives_the_local_table(tmp_path):
+    pytest.importorskip("ray")
+    port = _free_port()
+    # Ray's sockets live under its temp dir, whose path must stay short (AF_UNIX paths).
+    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+    head = subprocess.Popen(
+        [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--port", str(port)]
+        + ["--num-cpus", "2", "--temp-dir", temp_dir, "--include-dashboard=false", "--disable-usage-stats"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        args = [*TINY, "--seeds", "0,1", "--methods", "C3F"]
+        local = _run(*args, "--outdir", str(tmp_path / "local"))
+        assert local.returncode == 0, local.stderr[-3000:]
+        address = f"127.0.0.1:{port}"
+        cluster = _run(
+            *args, "--backend", "ray", "--address", address, "--outdir", str(tmp_path / "ray"), timeout=600
+        )
+        assert cluster.returncode == 0, cluster.stderr[-3000:]
+        assert "2 job(s)" in cluster.stdout and "(ray backend)" in cluster.stdout
+        assert _table_but_act(tmp_path / "ray" / "table.csv") == _table_but_act(
+            tmp_path / "local" / "table.csv"
+        )
+        # The jobs ran on that cluster (an embedded Ray would log under its own temp dir).
+        assert list(Path(temp_dir).glob("session_*/logs/worker-*")), "no worker of the cluster ran a task"
+        assert head.poll() is None, "the cluster stopped with the driver"
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)  # `ray start --block` stops its processes on SIGTERM
+        head.wait(timeout=120)
+        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 def test_a_ray_address_that_does_not_answer_is_refused_before_anything_runs(tmp_path):
