@@ -371,6 +371,20 @@ def test_episode_limit_truncates_and_done_battles_are_frozen():
     assert not core.done.any() and core.step_count.item() == 0
 
 
+def test_a_battle_that_is_over_takes_any_action_in_range():
+    core = duel_core(("stalker",), ("zealot",), ((5, 5),), ((28, 28),), episode_limit=1)
+    core.step(torch.tensor([[STOP]]))
+    assert core.done.item() and not core.action_mask[0, 0, ATTACK_0]  # the enemy is out of reach
+    before = core.state.clone()
+    out = core.step(torch.tensor([[ATTACK_0]]))  # masked, but the battle is over: accepted, frozen
+    assert out["reward"].item() == 0.0 and torch.equal(core.state, before)
+    with pytest.raises(ValueError, match="out of range"):  # the range still holds
+        core.step(torch.tensor([[99]]))
+    core.reset()
+    with pytest.raises(ValueError, match=r"actions\[0, 0\] = 6 is not available"):
+        core.step(torch.tensor([[ATTACK_0]]))
+
+
 def test_batch_equals_single_battles_with_the_same_seeds():
     b, steps, seed = 4, 120, 11
     scenario = SkirmishScenario.from_name("1s4z_vs_2s3z")

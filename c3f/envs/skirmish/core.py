@@ -119,6 +119,11 @@ _COMPILE_WHOLE_STEP_UP_TO = 256
 #: at B = 1,024; first compilation at B = 1 175 s against 165 s). The kernels, and the results, are
 #: the same.
 _COMPILE_OPTIONS = {"cpp_wrapper": True}
+#: The whole-step graph's options: also ``memory_planning``, which carves those buffers out of one
+#: pool allocated per call instead of one allocation each (+4-6 % env-steps/s at B = 1 in a
+#: same-process A/B; per tick at B = 1,024, where the buffers are few and large, no gain; see
+#: docs/skirmish.md, "One buffer pool per step").
+_WHOLE_STEP_COMPILE_OPTIONS = {**_COMPILE_OPTIONS, "memory_planning": True}
 
 
 def resolve_attacks(
@@ -358,7 +363,7 @@ class SkirmishCore:
             # whole step 47k / 24k env-steps/s at B = 256 / 1024, tick by tick 35k / 74k).
             if self.batch_size <= _COMPILE_WHOLE_STEP_UP_TO:
                 self._advance = torch.compile(
-                    self._advance, dynamic=False, fullgraph=True, options=_COMPILE_OPTIONS
+                    self._advance, dynamic=False, fullgraph=True, options=_WHOLE_STEP_COMPILE_OPTIONS
                 )
             else:
                 self._tick = torch.compile(
@@ -681,13 +686,19 @@ class SkirmishCore:
         if actions.dtype.is_floating_point or actions.dtype.is_complex or actions.dtype == torch.bool:
             raise ValueError(f"{name} has dtype {actions.dtype}; expected an integer dtype")
         actions = actions.to(device=self.device, dtype=torch.long)
-        out_of_range = (actions < 0) | (actions >= self.n_actions)
-        if out_of_range.any():
+        # The common case in few ops (at one battle each op costs microseconds, a tenth of a
+        # compiled step): one min/max for the range, one gather for the masks.
+        low, high = torch.aminmax(actions)
+        if low.item() < 0 or high.item() >= self.n_actions:
+            out_of_range = (actions < 0) | (actions >= self.n_actions)
             b, i = out_of_range.nonzero()[0].tolist()
             raise ValueError(
                 f"{name}[{b}, {i}] = {actions[b, i].item()} is out of range; expected an action in [0, {self.n_actions})"
             )
-        ok = self.action_mask.gather(-1, actions.unsqueeze(-1)).squeeze(-1) | self.done.unsqueeze(-1)
+        ok = self.action_mask.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        if ok.all():
+            return actions
+        ok = ok | self.done.unsqueeze(-1)  # a battle that is over takes any action
         if strict:
             if not ok.all():
                 b, i = (~ok).nonzero()[0].tolist()
