@@ -95,14 +95,15 @@ def test_encoder_rejects_wrong_observation_size():
         enc(td)
 
 
+@pytest.mark.parametrize("graph", [CoordinationGraph.full(3), CoordinationGraph(4, [(2, 0), (1, 3), (3, 0)])])
 @pytest.mark.parametrize("hidden_layers", [(), (7,)])
 @pytest.mark.parametrize("rank", [None, 2])
-def test_payoffs_are_the_symmetrised_head_outputs(rank, hidden_layers):
-    graph = CoordinationGraph.full(3)
+def test_payoffs_are_the_symmetrised_head_outputs(rank, hidden_layers, graph):
     head = PayoffHead(4, 3, graph, rank=rank, hidden_layers=hidden_layers)
-    h = torch.randn(2, 3, 4)
+    h = torch.randn(2, graph.n_agents, 4, requires_grad=True)
     p = head(h)
-    for e, (i, j) in enumerate(graph.pairs()):
+    expected = []
+    for i, j in graph.pairs():
         f_ij = head.net(torch.cat([h[:, i], h[:, j]], -1))
         f_ji = head.net(torch.cat([h[:, j], h[:, i]], -1))
         if rank is None:
@@ -112,10 +113,20 @@ def test_payoffs_are_the_symmetrised_head_outputs(rank, hidden_layers):
             f_ij = torch.einsum("bki,bkj->bij", lr_ij[:, :, 0], lr_ij[:, :, 1])
             f_ji = torch.einsum("bki,bkj->bij", lr_ji[:, :, 0], lr_ji[:, :, 1])
         # rows = action of edges_from (i), columns = action of edges_to (j)
-        torch.testing.assert_close(p[:, e], 0.5 * (f_ij + f_ji.transpose(-1, -2)))
-    # Swapping the two agents' histories transposes the edge's payoff matrix.
-    swapped = head(h[:, [1, 0, 2]])
-    torch.testing.assert_close(swapped[:, 0], p[:, 0].transpose(-1, -2))
+        expected.append(0.5 * (f_ij + f_ji.transpose(-1, -2)))
+    expected = torch.stack(expected, 1)
+    torch.testing.assert_close(p, expected)
+    # ... with the same gradients (the head's fast paths are only rearrangements of the sum)
+    weights = torch.randn_like(p)
+    got = torch.autograd.grad((p * weights).sum(), [h, *head.parameters()])
+    want = torch.autograd.grad((expected * weights).sum(), [h, *head.parameters()])
+    for g_got, g_want in zip(got, want, strict=True):
+        torch.testing.assert_close(g_got, g_want)
+    # Swapping the two agents' histories of an edge transposes its payoff matrix.
+    i, j = graph.pairs()[0]
+    order = list(range(graph.n_agents))
+    order[i], order[j] = j, i
+    torch.testing.assert_close(head(h[:, order])[:, 0], p[:, 0].transpose(-1, -2))
 
 
 def test_payoff_head_rejects_bad_rank():
