@@ -246,6 +246,30 @@ def test_partial_resets_do_not_recompile_the_compiled_step(batch_size):
     assert partial >= 2
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("batch_size", [1, 8, 300])
+def test_one_compiled_step_serves_every_setting_of_a_team_size(batch_size):
+    """The settings of a protocol's sequence share their sizes (5 v 5 here): after the first step
+    of the first, neither its later steps nor the other settings' cores compile again (a Python
+    float per setting, and at B = 1 the strides of the state after a step, each recompiled it)."""
+    g = torch.Generator().manual_seed(0)
+    first = SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), batch_size=batch_size, compile=True)
+    first.step(random_actions(first, g))  # compiles
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        for name in ("2s3z_vs_2s3z", "3s2z_vs_3s2z", "1s4z_vs_1s4z"):
+            core = (
+                first
+                if name == "2s3z_vs_2s3z"
+                else SkirmishCore(
+                    SkirmishScenario.from_name(name), batch_size=batch_size, seed=3, compile=True
+                )
+            )
+            for _ in range(150):
+                core.step(random_actions(core, g))
+                if core.done.any():
+                    core.reset(None if batch_size == 1 else core.done)
+
+
 def test_compile_must_be_a_bool():
     with pytest.raises(ValueError, match="compile='yes'; expected a bool"):
         SkirmishCore(SkirmishScenario.from_name("2s3z_vs_2s3z"), compile="yes")

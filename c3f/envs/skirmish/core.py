@@ -476,7 +476,12 @@ class SkirmishCore:
         self._enemy_total = team_max[n:].sum()
         # SMAC's max_reward: every enemy killed, all their hit points and shields, and the win bonus.
         self.max_reward = s.n_enemies * s.reward_death_value + s.reward_win + float(self._enemy_total)
-        self._reward_div = self.max_reward / s.reward_scale_rate if s.reward_scale else 1.0
+        # A tensor, not a float: a compiled step guards on the value of every Python number it
+        # reads, and this is the one that differs between the settings of one team size (3s2z,
+        # 2s3z, 1s4z), so as a float every setting compiled the step anew.
+        self._reward_div = torch.tensor(
+            self.max_reward / s.reward_scale_rate if s.reward_scale else 1.0, device=self.device
+        )
 
     def _formation(self) -> torch.Tensor:
         """Spawn points ``[U, 2]`` before jitter (absent slots sit at the spawn, unused)."""
@@ -743,7 +748,10 @@ class SkirmishCore:
             self._tick(tick, active, moving, goal_x, goal_y)
         self.pos = torch.stack([tick["x"].T, tick["y"].T], -1)
         for name in ("hp", "shield", "cooldown", "since_damage", "target", "fired_at"):
-            setattr(self, name, tick[name].T.contiguous())
+            # clone, not contiguous(): at B = 1 the transposed [1, U] view counts as contiguous
+            # with strides (1, 1), the allocated state has (U, 1), and a compiled step guards on
+            # strides (it compiled once more after the first step).
+            setattr(self, name, tick[name].T.clone(memory_format=torch.contiguous_format))
 
     def _tick(
         self,
