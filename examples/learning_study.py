@@ -41,7 +41,6 @@ Run:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -77,6 +76,7 @@ from c3f.meta.presets import (  # noqa: E402
     navigation_q_learning_settings,
     navigation_trainer_config,
 )
+from c3f.recipes import parse_recipe_config  # noqa: E402
 
 #: The anchors' methods and their mixer (c3f.anchors); every other method runs c3f's trainer.
 ANCHORS = {"anchor-vdn": "vdn", "anchor-iql": "iql"}
@@ -106,12 +106,7 @@ class Config:
 
 
 def parse_config(argv: list[str] | None = None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(Config):
-        parser.add_argument(
-            f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default
-        )
-    cfg = Config(**vars(parser.parse_args(argv)))
+    parser, cfg = parse_recipe_config(Config, {}, argv, description=__doc__.split("\n")[0])
     for name in ("episodes", "eval_every", "eval_worlds", "threads", "jobs", "bootstrap_resamples"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(cfg, name)}; expected an int >= 1")

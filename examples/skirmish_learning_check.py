@@ -22,7 +22,6 @@ Run:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import hashlib
@@ -40,6 +39,7 @@ from c3f.envs import make_task
 from c3f.envs.skirmish.policies import scripted_references
 from c3f.meta import SubTaskTrainer, greedy_episodes
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config
+from c3f.recipes import parse_recipe_config
 
 EVAL_SEED = 10_000
 #: The chosen trainer settings, whose values are the defaults of the flags below.
@@ -50,33 +50,29 @@ TRAINER = skirmish_trainer_config()
 class Config:
     """Every setting; each field is also a ``--flag``."""
 
-    task: str = "2s3z_vs_2s3z"
-    algorithms: str = "qmix,dcg,dicg"
-    seeds: str = "0"
-    episodes: int = 1600
-    eval_every: int = 200
-    eval_battles: int = 32
-    hidden_size: int = 64
-    batch_episodes: int = TRAINER.batch_episodes
-    buffer_episodes: int = TRAINER.buffer_episodes
-    episodes_per_poll: int = TRAINER.episodes_per_poll
-    updates_per_episode: int = TRAINER.updates_per_episode
+    task: str = "2s3z_vs_2s3z"  # the skirmish setting trained and evaluated on
+    algorithms: str = "qmix,dcg,dicg"  # comma-separated names of c3f.algorithms.ALGORITHMS
+    seeds: str = "0"  # comma-separated run seeds
+    episodes: int = 1600  # training battles per run
+    eval_every: int = 200  # training battles between greedy evaluations
+    eval_battles: int = 32  # fixed battles per evaluation (seeded 10000, 10001, ...)
+    hidden_size: int = 64  # GRU size of every algorithm's agents
+    batch_episodes: int = TRAINER.batch_episodes  # battles per gradient step
+    buffer_episodes: int = TRAINER.buffer_episodes  # replay capacity in battles
+    episodes_per_poll: int = TRAINER.episodes_per_poll  # battles collected at once (one batched env)
+    updates_per_episode: int = TRAINER.updates_per_episode  # gradient steps per collected battle
+    # env steps of the linear epsilon schedule, 1 -> 0.05
     eps_anneal_steps: int = skirmish_q_learning_settings()["eps_anneal_steps"]
     # Episodes between a run's checkpoints (0: at every evaluation). A checkpoint holds the replay
     # (about 0.9 GB for 2000 battles of 2s3z): the trainer's default, every 10 episodes, cost
     # more time than the training once the replay had filled.
     checkpoint_every: int = 0
-    threads: int = 1
+    threads: int = 1  # torch intra-op threads
     outdir: str = "runs/skirmish_learning_check"
 
 
 def parse_config(argv: list[str] | None = None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for field in dataclasses.fields(Config):
-        parser.add_argument(
-            f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default
-        )
-    cfg = Config(**vars(parser.parse_args(argv)))
+    parser, cfg = parse_recipe_config(Config, {}, argv, description=__doc__.split("\n")[0])
     unknown = [a for a in cfg.algorithms.split(",") if a not in ALGORITHMS]
     if unknown:
         parser.error(f"--algorithms {cfg.algorithms!r}; expected names of {list(ALGORITHMS)}")
