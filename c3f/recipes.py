@@ -51,6 +51,8 @@ def parse_recipe_config(
     comments = field_comments(config_cls)
     for field in dataclasses.fields(config_cls):
         text = comments.get(field.name, "")
+        if field.default is True:  # the flag is --no-name: it turns off what the comment describes
+            text = f"turns off: {text}" if text else "turns it off"
         text += f"{' ' if text else ''}(default: {field.default!r}"
         if field.name in paper and paper[field.name] != field.default:
             text += f"; --paper: {paper[field.name]!r}"

@@ -92,6 +92,7 @@ class Commented:
     # a comment separated from the field by a blank line is not the field's
 
     plain: int = 4
+    logging: bool = True  # write the log
     paper: bool = False
 
 
@@ -100,6 +101,7 @@ def test_field_comments_reads_each_fields_comment_from_the_source():
         "above": "a block above the field, kept over two lines",
         "trailing": "the comment on the field's line, 10 % of it",
         "wrapped": "a comment inside the field's multi-line statement",
+        "logging": "write the log",
     }
 
 
@@ -111,6 +113,8 @@ def test_help_shows_each_fields_comment_default_and_paper_value(capsys):
     assert "--trailing TRAILING the comment on the field's line, 10 % of it (default: 2; --paper: 20)" in text
     assert "--above ABOVE a block above the field, kept over two lines (default: 1)" in text
     assert "--plain PLAIN (default: 4)" in text
+    # a field defaulting to True is a --no- flag: its help says the flag turns the comment's thing off
+    assert "--no-logging turns off: write the log (default: True)" in text
 
 
 def test_the_skirmish_recipes_help_documents_its_flags(capsys):
