@@ -50,7 +50,7 @@ from c3f.algorithms.common import Algorithm
 from c3f.checkpoint import CheckpointError, backup_path, load_checkpoint, save_checkpoint
 from c3f.console import progress_bar
 from c3f.envs.conventions import env_sizes, episode_limit
-from c3f.meta.maml import MetaMode, MetaRates, MetaTask, meta_step, parameter_group_map
+from c3f.meta.maml import MetaMode, MetaRates, MetaTask, distance_by_group, meta_step, parameter_group_map
 from c3f.meta.training import (
     RunResult,
     SubTaskTrainer,
@@ -527,12 +527,14 @@ class MetaLearner:
     # -- phase 2 ----------------------------------------------------------------------------------
     def meta_update(self, results: Sequence[RunResult], mode: MetaMode | str | None = None) -> TensorDict:
         """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps of
-        ``mode`` (default: the learner's)."""
+        ``mode`` (default: the learner's). How far the steps moved ``theta_m`` from the mean (L2,
+        per parameter group and ``all``) is logged under ``meta_update/moved_from_mean/<group>``
+        and shown on the progress line."""
         mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
         task_params = [r.params for r in results]
-        theta = _mean_params(task_params)
+        theta = mean = _mean_params(task_params)
         with _seeded(derive_seed(self.seed, _META_UPDATE)):
             loss = self.algorithm.build(_make_env(self.train_tasks[0])).loss
         groups = parameter_group_map(loss, theta)
@@ -557,7 +559,11 @@ class MetaLearner:
                     inner_steps=self.inner_steps,
                     max_grad_norm=self.max_grad_norm,
                 )
+                moved = distance_by_group(theta, mean, groups)
+                bar.set_postfix({"moved_from_mean": f"{moved['all']:.3g}"}, refresh=False)
                 bar.update(1)
+        for group, value in moved.items():
+            self._log("meta_update", f"moved_from_mean/{group}", [value])
         return theta
 
     def check_meta_batches(self, mode: MetaMode | str | None = None) -> tuple[int, int]:

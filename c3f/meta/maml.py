@@ -35,6 +35,7 @@ __all__ = [
     "MetaMode",
     "MetaRates",
     "MetaTask",
+    "distance_by_group",
     "maml_meta_gradient",
     "meta_step",
     "meta_update",
@@ -254,6 +255,29 @@ def _check_groups(params: TensorDictBase, groups: Mapping[ParamKey, str], what: 
             f"{sorted('.'.join(k) for k in set(groups) - set(keys))}"
         )
     return keys
+
+
+def distance_by_group(
+    params: TensorDictBase, reference: TensorDictBase, groups: Mapping[ParamKey, str]
+) -> dict[str, float]:
+    """The L2 distance between ``params`` and ``reference`` within each parameter group, and over
+    all of them (``"all"``): how far a meta-update moved the meta policy. A step of eq. (5) is
+    ``beta * gradient``, and the gradient's scale follows the reward's, so rates that move a
+    network on one env can leave it where it was on another; this is the number that shows it.
+
+    Examples:
+        >>> a = TensorDict({("u",): torch.tensor([3.0]), ("p",): torch.tensor([0.0, 4.0])}, [])
+        >>> distance_by_group(a, a * 0, {("u",): "utility", ("p",): "payoff"})
+        {'payoff': 4.0, 'utility': 3.0, 'all': 5.0}
+    """
+    keys = _check_groups(params, groups, "params")
+    _check_groups(reference, groups, "reference")
+    squares: dict[str, float] = {}
+    for key in sorted(keys, key=lambda k: (groups[k], k)):
+        diff = params.get(key).detach().double() - reference.get(key).detach().double()
+        squares[groups[key]] = squares.get(groups[key], 0.0) + float(diff.square().sum())
+    squares["all"] = sum(squares.values())
+    return {group: math.sqrt(value) for group, value in squares.items()}
 
 
 def _as_task(task: MetaTask | tuple) -> MetaTask:

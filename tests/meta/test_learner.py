@@ -1,5 +1,6 @@
 """The meta-learner: phases, determinism, meta-update modes, meta-test init, chunking, baseline, validation."""
 
+import math
 import re
 
 import pytest
@@ -113,6 +114,23 @@ def test_maml_moves_away_from_the_mean_and_seed_matters():
     for key in averaged.keys(True, True):
         expected = torch.stack([r.params[key] for r in results]).mean(0)
         assert torch.equal(averaged[key], expected)
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.5])
+def test_the_meta_update_logs_how_far_it_moved_theta_from_the_sub_tasks_mean(tmp_path, beta):
+    learner = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta=beta), workdir=tmp_path)
+    results = learner.meta_train()
+    meta = learner.meta_update(results)
+    mean = {k: torch.stack([r.params[k] for r in results]).mean(0) for k in meta.keys(True, True)}
+    expected = math.sqrt(sum(float((meta[k].double() - mean[k].double()).square().sum()) for k in mean))
+    logged = {
+        p.stem: float(p.read_text().split(",")[-1])
+        for p in (tmp_path / "logs").rglob("*.csv")
+        if "moved_from_mean" in str(p)
+    }
+    assert set(logged) == {"all", "encoder", "utility", "payoff"}
+    assert logged["all"] == pytest.approx(expected, rel=1e-5)
+    assert (logged["all"] > 1e-4) == (beta > 0)  # beta 0: the meta policy is the mean
 
 
 def test_reptile_beta_one_one_task_gives_the_task_params():

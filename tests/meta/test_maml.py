@@ -14,6 +14,7 @@ from c3f.meta import (
     MetaMode,
     MetaRates,
     MetaTask,
+    distance_by_group,
     maml_meta_gradient,
     meta_step,
     meta_update,
@@ -267,6 +268,34 @@ def test_meta_update_is_theta_minus_beta_g_per_group_by_hand():
     assert seen == len(list(theta.keys(True, True))) and seen > 4
     # Not in place: the inputs are unchanged.
     assert all(torch.equal(theta.get(k), before.get(k)) for k in before.keys(True, True))
+
+
+def test_distance_by_group_is_the_l2_norm_of_the_difference_within_each_group_by_hand():
+    a = TensorDict(
+        {
+            ("e", "w"): torch.tensor([1.0, 2.0]),
+            ("u", "w"): torch.tensor([[0.0, 3.0]]),
+            ("u", "b"): torch.tensor([4.0]),
+            ("p", "w"): torch.tensor([2.0]),
+        },
+        [],
+    )
+    b = TensorDict(
+        {
+            ("e", "w"): torch.tensor([1.0, 0.0]),
+            ("u", "w"): torch.tensor([[0.0, 0.0]]),
+            ("u", "b"): torch.tensor([0.0]),
+            ("p", "w"): torch.tensor([2.0]),
+        },
+        [],
+    )
+    groups = {("e", "w"): "encoder", ("u", "w"): "utility", ("u", "b"): "utility", ("p", "w"): "payoff"}
+    # encoder: |(0, 2)| = 2; utility: |(0, 3, 4)| = 5 (two tensors); payoff: 0; all: sqrt(4 + 25)
+    assert distance_by_group(a, b, groups) == pytest.approx(
+        {"encoder": 2.0, "utility": 5.0, "payoff": 0.0, "all": math.sqrt(29.0)}
+    )
+    with pytest.raises(ValueError, match="reference and groups have different keys"):
+        distance_by_group(a, b.exclude(("p", "w")), groups)
 
 
 def test_parameter_group_map_matches_the_network_names():
