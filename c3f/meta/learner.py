@@ -473,6 +473,22 @@ class MetaLearner:
             env.close()
         return params
 
+    def transfer_initial_params(self) -> TensorDict:
+        """The random init the sequential-transfer baseline's first run starts from (its own,
+        seeded ``(seed, TRANSFER, 0)``; not :meth:`initial_params`), e.g. to measure how far
+        :meth:`sequential_transfer` moved its network."""
+        return SubTaskTrainer(**self._transfer_kwargs(0, init=None)).initial_params()
+
+    def _transfer_kwargs(self, i: int, init: TensorDictBase | None) -> dict[str, Any]:
+        """The :class:`SubTaskTrainer` arguments of sequential transfer's run on training task ``i``."""
+        return self._trainer_kwargs(
+            self.train_tasks[i],
+            self.meta_train_episodes,
+            derive_seed(self.seed, _TRANSFER, i),
+            self._path(f"transfer_train_{i}"),
+            init=init,
+        )
+
     def meta_train(self, joint: bool | None = None) -> list[RunResult]:
         """The sub-task policies: one independent run of ``meta_train_episodes`` per
         meta-training sub-task from :meth:`initial_params` (in ``workers`` processes if more than
@@ -701,13 +717,7 @@ class MetaLearner:
         try:
             results, init = [], None
             for i, task in enumerate(self.train_tasks):
-                kwargs = self._trainer_kwargs(
-                    task,
-                    self.meta_train_episodes,
-                    derive_seed(self.seed, _TRANSFER, i),
-                    self._path(f"transfer_train_{i}"),
-                    init=init,
-                )
+                kwargs = self._transfer_kwargs(i, init)
                 result = self._train(f"transfer {i + 1}/{len(self.train_tasks)} {_task_name(task)}", **kwargs)
                 self._log_run("transfer_train", f"task{i}/", result)
                 results.append(result)

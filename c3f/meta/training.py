@@ -724,15 +724,38 @@ class SubTaskTrainer:
         finally:
             torch.random.set_rng_state(outer_rng)
 
-    def _run(self) -> RunResult:
-        cfg = self.config
+    def _build(self):
+        """The run's envs, episode limits, algorithm parts and target updater, with the parameters
+        it trains from: the random init of its seed (the construction draws from
+        ``torch.manual_seed(seed)``) or ``init_params``."""
         torch.manual_seed(self.seed)
-        k = cfg.episodes_per_poll
-        envs, limits = make_task_envs(self.tasks, self._factories, k, cfg, self.episode_limit)
+        envs, limits = make_task_envs(
+            self.tasks, self._factories, self.config.episodes_per_poll, self.config, self.episode_limit
+        )
         parts = self.algorithm.build(envs[0])
-        target_updater = make_target_updater(parts.loss, cfg)
+        # before loading: torchrl warns when a loss's target parameters change with no updater
+        target_updater = make_target_updater(parts.loss, self.config)
         if self.init_params is not None:
             parts.load_params(self.init_params)
+        return envs, limits, parts, target_updater
+
+    def initial_params(self) -> TensorDict:
+        """The value-network parameters the run starts training from (its random init, or
+        ``init_params``), e.g. to measure how far training moved them. The caller's torch global
+        RNG is left unchanged."""
+        outer_rng = torch.random.get_rng_state()
+        try:
+            envs, _, parts, _ = self._build()
+            for env in envs:
+                env.close()
+            return parts.get_params()
+        finally:
+            torch.random.set_rng_state(outer_rng)
+
+    def _run(self) -> RunResult:
+        cfg = self.config
+        k = cfg.episodes_per_poll
+        envs, limits, parts, target_updater = self._build()
         pad_to = max(limits)
         buffer = replay_buffer(cfg)
         collectors = [self._collector(parts, env, limit) for env, limit in zip(envs, limits, strict=True)]

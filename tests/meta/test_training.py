@@ -206,6 +206,25 @@ def test_init_params_are_used():
     assert params_equal(again.params, donor)
 
 
+@pytest.mark.parametrize("episodes_per_poll", [1, 2])
+def test_initial_params_are_what_the_run_trains_from(episodes_per_poll):
+    task = _nav(4)
+    config = _config(batch_episodes=5, episodes_per_poll=episodes_per_poll)  # the batch never fills
+
+    def trainer(seed, **kwargs):
+        return SubTaskTrainer(task, _dcg(), config, episodes=2, seed=seed, **kwargs)
+
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    init = trainer(4).initial_params()
+    assert torch.equal(torch.random.get_rng_state(), before)  # the caller's stream is left alone
+    # no gradient step in the run: its final parameters are the ones it started from
+    assert params_equal(trainer(4).run().params, init)
+    assert not params_equal(trainer(5).initial_params(), init)  # the init follows the seed
+    donor = trainer(5).initial_params()
+    assert params_equal(trainer(4, init_params=donor).initial_params(), donor)
+
+
 def test_episode_limit_truncates_longer_episodes():
     result = SubTaskTrainer(_nav(10), _dcg(), _config(), episodes=3, seed=0, episode_limit=4).run()
     assert [m["length"] for m in result.episode_metrics] == [4.0] * 3
