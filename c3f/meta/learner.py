@@ -477,15 +477,18 @@ class MetaLearner:
         """The random init the sequential-transfer baseline's first run starts from (its own,
         seeded ``(seed, TRANSFER, 0)``; not :meth:`initial_params`), e.g. to measure how far
         :meth:`sequential_transfer` moved its network."""
-        return SubTaskTrainer(**self._transfer_kwargs(0, init=None)).initial_params()
+        return SubTaskTrainer(**self._transfer_kwargs(0, init=None, checkpoint=False)).initial_params()
 
-    def _transfer_kwargs(self, i: int, init: TensorDictBase | None) -> dict[str, Any]:
-        """The :class:`SubTaskTrainer` arguments of sequential transfer's run on training task ``i``."""
+    def _transfer_kwargs(
+        self, i: int, init: TensorDictBase | None, checkpoint: bool = True
+    ) -> dict[str, Any]:
+        """The :class:`SubTaskTrainer` arguments of sequential transfer's run on training task ``i``
+        (without ``checkpoint``: no checkpoint file, and no folder made for one)."""
         return self._trainer_kwargs(
             self.train_tasks[i],
             self.meta_train_episodes,
             derive_seed(self.seed, _TRANSFER, i),
-            self._path(f"transfer_train_{i}"),
+            self._path(f"transfer_train_{i}") if checkpoint else None,
             init=init,
         )
 

@@ -133,11 +133,14 @@ def test_the_meta_update_logs_how_far_it_moved_theta_from_the_sub_tasks_mean(tmp
     assert (logged["all"] > 1e-4) == (beta > 0)  # beta 0: the meta policy is the mean
 
 
-def test_transfer_initial_params_are_the_first_transfer_runs_start_and_not_theta_0():
+def test_transfer_initial_params_are_the_first_transfer_runs_start_and_not_theta_0(tmp_path):
     # batches of 7 episodes never fill in 6: no gradient step, each run ends where it started
     learner = _learner(_matrix2(), trainer=_trainer(batch_episodes=7))
+    init = _learner(
+        _matrix2(), trainer=_trainer(batch_episodes=7), workdir=tmp_path
+    ).transfer_initial_params()
+    assert not any(tmp_path.iterdir())  # it reads and writes no checkpoint
     result = learner.sequential_transfer()
-    init = learner.transfer_initial_params()
     assert _equal(result.train_results[0].params, init)
     assert _equal(result.train_results[1].params, init)  # the second run starts from the first's end
     assert not _equal(init, learner.initial_params())  # its own init, not meta-training's theta_0
