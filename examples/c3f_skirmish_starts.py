@@ -17,7 +17,16 @@ prints and writes ``<outdir>/starts.md``, a row per network:
 * the greedy win rate and allied health lost on the ``--eval-battles`` fixed battles of each
   meta-training setting and of the held-out one.
 
-A network whose run has not finished is left out, with a line saying so.
+A network whose run has not finished is left out, with a line saying so. Once C3F's
+meta-training runs have finished, two more things are there:
+
+* a column per meta-training setting with each network's TD loss on 64 battles of C3F's run on
+  that setting (drawn from its replay with a fixed generator; the loss each run trains on, its
+  target the network itself, as in the meta-update);
+* with ``--outer-rates 0.1,1`` (this script's one flag of its own), a row per outer rate
+  ``beta_u``: the meta policy the same runs give with that rate (``beta_p`` in the run's ratio
+  to ``beta_u``, the run's ``alpha`` and number of steps), for choosing rates on the
+  meta-training settings rather than on the held-out one.
 
     python examples/c3f_skirmish_starts.py --seeds 0,1,2 --meta-train-episodes 400 \\
         --meta-test-episodes 1600 --eval-every 200 --eval-battles 32 --hidden-size 64 \\
@@ -27,6 +36,7 @@ A network whose run has not finished is left out, with a line saying so.
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from pathlib import Path
@@ -39,14 +49,19 @@ import c3f_skirmish as recipe  # noqa: E402  (the sibling recipe whose runs this
 
 from c3f.checkpoint import read_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
+from c3f.meta import MetaRates  # noqa: E402
 from c3f.meta.learner import MetaLearner  # noqa: E402
 
 ALGORITHM = "dcg"  # C3F and DCG-transfer share a learner (and its run folder)
+TD_BATTLES = 64  # replay battles per meta-training setting for the TD-loss columns
 
 
 def _distance(a: TensorDict, b: TensorDict) -> float:
     return math.sqrt(
-        sum(float((a.get(k).double() - b.get(k).double()).square().sum()) for k in a.keys(True, True))
+        sum(
+            float((a.get(k).detach().double() - b.get(k).detach().double()).square().sum())
+            for k in a.keys(True, True)
+        )
     )
 
 
@@ -68,13 +83,29 @@ def fine_tune_start(learner: MetaLearner, name: str) -> TensorDict | None:
     return None if not evals else TensorDict(evals["eval_params"][0], [])
 
 
-def starts(cfg: recipe.Config, sequence: str, seed: int) -> tuple[list[dict], list[str]]:
+def outer_rate_list(parser: argparse.ArgumentParser, text: str) -> list[float]:
+    """``--outer-rates``: comma-separated finite floats >= 0 (empty: none)."""
+    rates = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        try:
+            value = float(part)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value >= 0):
+            parser.error(f"--outer-rates {text}: {part!r} is not a float >= 0; expected e.g. 0.1,1")
+        rates.append(value)
+    return rates
+
+
+def starts(
+    cfg: recipe.Config, sequence: str, seed: int, outer_rates: list[float] = ()
+) -> tuple[list[dict], list[str]]:
     """The rows of one sequence and seed, and the networks missing from them."""
     learner = recipe.make_learner(cfg, sequence, seed, ALGORITHM)
     if not (learner.workdir / "checkpoints").is_dir():
         return [], [f"every network (no run in {learner.workdir})"]
     algorithm = recipe.make_method_algorithm(cfg, ALGORITHM)
-    n = len(learner.train_tasks)
+    n, missing = len(learner.train_tasks), []
     theta_0, transfer_0 = learner.initial_params(), learner.transfer_initial_params()
     networks: list[tuple[str, TensorDict | None, TensorDict, str]] = [("theta_0", theta_0, theta_0, "")]
     c3f_runs = [finished_params(learner, f"meta_train_{i}") for i in range(n)]
@@ -95,13 +126,34 @@ def starts(cfg: recipe.Config, sequence: str, seed: int) -> tuple[list[dict], li
             "" if meta is None or mean is None else f"{_distance(meta, mean):.4g}",
         )
     )
+    td_batches, td_loss = [], None
+    if None not in c3f_runs:  # finished: meta_train() loads them (with their replays), trains nothing
+        learner.progress = False
+        results = learner.meta_train(joint=False)
+        draw = torch.Generator().manual_seed(0)
+        td_batches = [
+            r.replay_buffer[torch.randperm(len(r.replay_buffer), generator=draw)[:TD_BATTLES]]
+            for r in results
+        ]
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            td_loss = algorithm.build(learner.train_tasks[0].make_env()).loss
+        ratio = cfg.beta_payoff / cfg.beta_utility if cfg.beta_utility else 0.0
+        for beta in outer_rates:
+            rates = MetaRates(alpha=cfg.alpha, beta=beta, groups={"payoff": beta * ratio})
+            theta = learner.meta_update(results, rates=rates)
+            networks.append(
+                (f"C3F meta policy, beta_u {beta:g}", theta, theta_0, f"{_distance(theta, mean):.4g}")
+            )
+    elif outer_rates:
+        missing.append("the meta policies of --outer-rates (C3F's meta-training runs)")
     networks.append(("DCG-transfer init", transfer_0, transfer_0, ""))
     networks += [
         (f"DCG-transfer after {t.name}", finished_params(learner, f"transfer_train_{i}"), transfer_0, "")
         for i, t in enumerate(learner.train_tasks)
     ]
     tasks = [*learner.train_tasks, learner.test_task]
-    rows, missing = [], []
+    rows = []
     for name, params, own_init, from_mean in networks:
         if params is None:
             missing.append(name)
@@ -111,6 +163,11 @@ def starts(cfg: recipe.Config, sequence: str, seed: int) -> tuple[list[dict], li
             "from its init": f"{_distance(params, own_init):.3g}",
             "from the mean": from_mean,
         }
+        with torch.no_grad():
+            for task, batch in zip(learner.train_tasks, td_batches, strict=False):
+                row[f"TD loss {task.name}"] = (
+                    f"{float(td_loss.functional_loss(batch, params, None)['loss']):.4g}"
+                )
         for task in tasks:
             m = recipe.evaluate_params(cfg, algorithm, params, task)
             row[task.name] = f"{m['win']:.2f} / {m['ally_hp_loss']:.2f}"
@@ -120,7 +177,17 @@ def starts(cfg: recipe.Config, sequence: str, seed: int) -> tuple[list[dict], li
 
 def main(argv: list[str] | None = None) -> None:
     quiet_third_party_logs()
-    cfg = recipe.parse_config(argv)
+    own = argparse.ArgumentParser(
+        add_help=False, usage="%(prog)s [--outer-rates RATES] [c3f_skirmish.py flags]"
+    )
+    own.add_argument(
+        "--outer-rates", default="", help="comma-separated beta_u values to try (see the docstring)"
+    )
+    known, rest = own.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        own.print_help()  # this script's flag, then the recipe's
+    outer_rates = outer_rate_list(own, known.outer_rates)
+    cfg = recipe.parse_config(rest)
     torch.set_num_threads(cfg.threads)
     lines = [
         "Greedy win rate / allied health lost on the fixed battles of each setting; distances are L2 "
@@ -129,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     for sequence in recipe.sequence_list(cfg):
         for seed in recipe.seed_list(cfg):
-            rows, missing = starts(cfg, sequence, seed)
+            rows, missing = starts(cfg, sequence, seed, outer_rates)
             lines.append(f"## {sequence}, seed {seed}")
             lines.append("")
             if rows:

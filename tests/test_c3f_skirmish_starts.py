@@ -17,7 +17,7 @@ TINY = [
     *("--seeds", "0", "--meta-train-episodes", "4", "--meta-test-episodes", "4", "--eval-every", "2"),
     *("--episode-limit", "15", "--eval-battles", "3", "--hidden-size", "8", "--batch-episodes", "2"),
     *("--meta-batch-episodes", "2", "--episodes-per-poll", "2", "--updates-per-episode", "1"),
-    *("--beta-utility", "0.5", "--beta-payoff", "0.4", "--no-anchor"),  # rates that move theta_m
+    *("--beta-utility", "0.05", "--beta-payoff", "0.04", "--no-anchor"),  # rates that move theta_m
 ]
 
 
@@ -39,7 +39,7 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
         capture_output=True, text=True, timeout=300, cwd=ROOT,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
-    starts.main(args)
+    starts.main(["--outer-rates", "0,0.5", *args])
     text = capsys.readouterr().out
     assert "Not there yet (run not finished or not started): DCG-transfer after 3s2z_vs_3s2z, " in text
     rows = _rows(text)
@@ -49,8 +49,17 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
         "C3F run on 1s4z_vs_1s4z",
         "their mean",
         "C3F meta policy",
+        "C3F meta policy, beta_u 0",
+        "C3F meta policy, beta_u 0.5",
         "DCG-transfer init",  # built from the seed: it needs no run
     ]
+    # beta_u 0 (and beta_p 0.8 x 0): no meta step, the network is the mean, cell for cell
+    assert rows["C3F meta policy, beta_u 0"][0] == rows["their mean"][0]
+    assert rows["C3F meta policy, beta_u 0"][2:] == rows["their mean"][2:]
+    assert float(rows["C3F meta policy, beta_u 0"][1]) == 0.0
+    assert float(rows["C3F meta policy, beta_u 0.5"][1]) > float(rows["C3F meta policy"][1])
+    header = next(line for line in text.splitlines() if line.startswith("| network"))
+    assert "| TD loss 3s2z_vs_3s2z | TD loss 1s4z_vs_1s4z |" in header
     assert rows["theta_0"][0] == rows["DCG-transfer init"][0] == "0"
     # the distances, against the checkpoints read here
     cfg = starts.recipe.parse_config(args)
@@ -68,9 +77,11 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
     ).read_text()
     assert float(rows["C3F meta policy"][1]) == pytest.approx(float(logged.split(",")[-1]), rel=1e-3)
     assert float(rows["C3F meta policy"][1]) > 0
-    # every cell: a win rate over 3 battles (a multiple of 1/3) / the health lost, in [0, 1]
+    # every TD loss is a loss; every battle cell a win rate over 3 battles (a multiple of 1/3) /
+    # the health lost, in [0, 1]
     for cells in rows.values():
-        for cell in cells[2:]:
+        assert all(float(cell) >= 0 for cell in cells[2:4])
+        for cell in cells[4:]:
             win, lost = (float(x) for x in cell.split(" / "))
             assert round(win * 3, 2) in (0.0, 1.0, 2.0, 3.0) and 0 <= lost <= 1
     # theta_0's battles are those of the untrained network the recipe evaluates
@@ -88,3 +99,9 @@ def test_no_run_is_a_line_saying_so(tmp_path, capsys):
         "Not there yet (run not finished or not started): every network (no run in" in capsys.readouterr().out
     )
     assert not (tmp_path / "runs").exists()  # nothing made on the way
+
+
+def test_bad_outer_rates_are_refused_naming_the_flag(capsys):
+    with pytest.raises(SystemExit):
+        load_recipe("c3f_skirmish_starts").main(["--outer-rates", "0.1,-1", *TINY])
+    assert "--outer-rates 0.1,-1: '-1' is not a float >= 0; expected e.g. 0.1,1" in capsys.readouterr().err

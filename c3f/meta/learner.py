@@ -544,20 +544,28 @@ class MetaLearner:
                 bar.update(1)
 
     # -- phase 2 ----------------------------------------------------------------------------------
-    def meta_update(self, results: Sequence[RunResult], mode: MetaMode | str | None = None) -> TensorDict:
+    def meta_update(
+        self, results: Sequence[RunResult], mode: MetaMode | str | None = None, rates: MetaRates | None = None
+    ) -> TensorDict:
         """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps of
-        ``mode`` (default: the learner's). How far the steps moved ``theta_m`` from the mean (L2,
-        per parameter group and ``all``) is logged under ``meta_update/moved_from_mean/<group>``
-        and shown on the progress line."""
+        ``mode`` (default: the learner's) with ``rates`` (default: the learner's). How far the
+        steps moved ``theta_m`` from the mean (L2, per parameter group and ``all``) is shown on the
+        progress line and, for the learner's own rates, logged under
+        ``meta_update/moved_from_mean/<group>`` (other rates are a question asked of the runs,
+        e.g. which rates to choose, not part of the run's record)."""
         mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
+        own_rates = rates is None
+        rates = self.rates if own_rates else rates
+        if not isinstance(rates, MetaRates):
+            raise ValueError(f"rates is a {type(rates).__name__}; expected a MetaRates or None")
         task_params = [r.params for r in results]
         theta = mean = _mean_params(task_params)
         with _seeded(derive_seed(self.seed, _META_UPDATE)):
             loss = self.algorithm.build(_make_env(self.train_tasks[0])).loss
         groups = parameter_group_map(loss, theta)
-        rates = self.rates.with_defaults(self.algorithm.default_group_rates(self.rates.beta))
+        rates = rates.with_defaults(self.algorithm.default_group_rates(rates.beta))
         n_support, n_query = self.check_meta_batches(mode)
         with (
             _seeded(derive_seed(self.seed, _META_UPDATE, 1)),
@@ -581,8 +589,9 @@ class MetaLearner:
                 moved = distance_by_group(theta, mean, groups)
                 bar.set_postfix({"moved_from_mean": f"{moved['all']:.3g}"}, refresh=False)
                 bar.update(1)
-        for group, value in moved.items():
-            self._log("meta_update", f"moved_from_mean/{group}", [value])
+        if own_rates:
+            for group, value in moved.items():
+                self._log("meta_update", f"moved_from_mean/{group}", [value])
         return theta
 
     def check_meta_batches(self, mode: MetaMode | str | None = None) -> tuple[int, int]:

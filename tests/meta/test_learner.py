@@ -133,6 +133,21 @@ def test_the_meta_update_logs_how_far_it_moved_theta_from_the_sub_tasks_mean(tmp
     assert (logged["all"] > 1e-4) == (beta > 0)  # beta 0: the meta policy is the mean
 
 
+def test_other_rates_give_their_meta_policy_and_leave_the_runs_log_alone(tmp_path):
+    learner = _learner(_matrix2(), mode="maml", rates=MetaRates(alpha=0.1, beta=0.5), workdir=tmp_path)
+    results = learner.meta_train()
+    own = learner.meta_update(results)
+    logged = sorted((tmp_path / "logs").rglob("moved_from_mean/*.csv"))
+    before = [p.read_text() for p in logged]
+    assert _equal(learner.meta_update(results, rates=MetaRates(alpha=0.1, beta=0.5)), own)
+    averaged = learner.meta_update(results, rates=MetaRates(alpha=0.1, beta=0.0))
+    for key in averaged.keys(True, True):
+        assert torch.equal(averaged[key], torch.stack([r.params[key] for r in results]).mean(0))
+    assert [p.read_text() for p in logged] == before  # only the learner's own rates are logged
+    with pytest.raises(ValueError, match="rates is a float; expected a MetaRates or None"):
+        learner.meta_update(results, rates=0.5)
+
+
 def test_transfer_initial_params_are_the_first_transfer_runs_start_and_not_theta_0(tmp_path):
     # batches of 7 episodes never fill in 6: no gradient step, each run ends where it started
     learner = _learner(_matrix2(), trainer=_trainer(batch_episodes=7))
