@@ -181,7 +181,11 @@ def main(argv: list[str] | None = None) -> None:
         add_help=False, usage="%(prog)s [--outer-rates RATES] [c3f_skirmish.py flags]"
     )
     own.add_argument(
-        "--outer-rates", default="", help="comma-separated beta_u values to try (see the docstring)"
+        "--outer-rates",
+        default="",
+        metavar="RATES",
+        help="comma-separated outer rates beta_u: a row each with the meta policy that C3F's finished "
+        "meta-training runs give under it (beta_p in the run's ratio to beta_u)",
     )
     known, rest = own.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:
