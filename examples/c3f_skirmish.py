@@ -151,10 +151,13 @@ class Config:
     eps_anneal_steps: int = skirmish_q_learning_settings()["eps_anneal_steps"]
     fine_tune_eps_start: float = 0.3  # every method's fine-tuning starts from this epsilon ...
     fine_tune_eps_anneal_steps: int = 20_000  # ... and anneals it to 0.05 over this many env steps
-    # The meta-update rates of the navigation recipe (chosen there; not tuned on the battles).
-    alpha: float = 0.01
-    beta_utility: float = 0.002
-    beta_payoff: float = 0.0016
+    # The meta-update rates of the navigation recipe (chosen there, not tuned on the battles). On
+    # the "4 x 8" battles they move the meta policy about 2e-4 from the sub-tasks' mean, and larger
+    # outer rates raise its TD loss on the meta-training replays (docs/skirmish/fig6_2s3z_4x8/):
+    # there C3F is, in effect, that mean. examples/c3f_skirmish_starts.py --outer-rates measures it.
+    alpha: float = 0.01  # MAML inner rate, eq. (4)
+    beta_utility: float = 0.002  # outer rate of the encoder and utility module, eq. (5)
+    beta_payoff: float = 0.0016  # outer rate of DCG's payoff module, eq. (5)
     anchor: bool = True  # run the TorchRL anchor on every held-out setting
     anchor_frames: int = 1600  # the anchor's training frames (multiples of its 800-frame poll)
     anchor_eval_every_frames: int = 800
