@@ -49,20 +49,11 @@ import c3f_skirmish as recipe  # noqa: E402  (the sibling recipe whose runs this
 
 from c3f.checkpoint import read_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
-from c3f.meta import MetaRates  # noqa: E402
+from c3f.meta import MetaRates, distance_by_group, parameter_group_map  # noqa: E402
 from c3f.meta.learner import MetaLearner  # noqa: E402
 
 ALGORITHM = "dcg"  # C3F and DCG-transfer share a learner (and its run folder)
 TD_BATTLES = 64  # replay battles per meta-training setting for the TD-loss columns
-
-
-def _distance(a: TensorDict, b: TensorDict) -> float:
-    return math.sqrt(
-        sum(
-            float((a.get(k).detach().double() - b.get(k).detach().double()).square().sum())
-            for k in a.keys(True, True)
-        )
-    )
 
 
 def finished_params(learner: MetaLearner, name: str) -> TensorDict | None:
@@ -107,6 +98,13 @@ def starts(
     algorithm = recipe.make_method_algorithm(cfg, ALGORITHM)
     n, missing = len(learner.train_tasks), []
     theta_0, transfer_0 = learner.initial_params(), learner.transfer_initial_params()
+    with torch.random.fork_rng():  # a loss for the parameter groups and the TD losses; no RNG drawn
+        loss = algorithm.build(learner.train_tasks[0].make_env()).loss
+    groups = parameter_group_map(loss, theta_0)
+
+    def distance(a: TensorDict, b: TensorDict) -> float:
+        return distance_by_group(a, b, groups)["all"]
+
     networks: list[tuple[str, TensorDict | None, TensorDict, str]] = [("theta_0", theta_0, theta_0, "")]
     c3f_runs = [finished_params(learner, f"meta_train_{i}") for i in range(n)]
     networks += [
@@ -123,10 +121,10 @@ def starts(
             "C3F meta policy",
             meta,
             theta_0,
-            "" if meta is None or mean is None else f"{_distance(meta, mean):.4g}",
+            "" if meta is None or mean is None else f"{distance(meta, mean):.4g}",
         )
     )
-    td_batches, td_loss = [], None
+    td_batches = []
     if None not in c3f_runs:  # finished: meta_train() loads them (with their replays), trains nothing
         learner.progress = False
         results = learner.meta_train(joint=False)
@@ -135,15 +133,12 @@ def starts(
             r.replay_buffer[torch.randperm(len(r.replay_buffer), generator=draw)[:TD_BATTLES]]
             for r in results
         ]
-        with torch.random.fork_rng():
-            torch.manual_seed(0)
-            td_loss = algorithm.build(learner.train_tasks[0].make_env()).loss
         ratio = cfg.beta_payoff / cfg.beta_utility if cfg.beta_utility else 0.0
         for beta in outer_rates:
             rates = MetaRates(alpha=cfg.alpha, beta=beta, groups={"payoff": beta * ratio})
             theta = learner.meta_update(results, rates=rates)
             networks.append(
-                (f"C3F meta policy, beta_u {beta:g}", theta, theta_0, f"{_distance(theta, mean):.4g}")
+                (f"C3F meta policy, beta_u {beta:g}", theta, theta_0, f"{distance(theta, mean):.4g}")
             )
     elif outer_rates:
         missing.append("the meta policies of --outer-rates (C3F's meta-training runs)")
@@ -160,13 +155,13 @@ def starts(
             continue
         row = {
             "network": name,
-            "from its init": f"{_distance(params, own_init):.3g}",
+            "from its init": f"{distance(params, own_init):.3g}",
             "from the mean": from_mean,
         }
         with torch.no_grad():
             for task, batch in zip(learner.train_tasks, td_batches, strict=False):
                 row[f"TD loss {task.name}"] = (
-                    f"{float(td_loss.functional_loss(batch, params, None)['loss']):.4g}"
+                    f"{float(loss.functional_loss(batch, params, None)['loss']):.4g}"
                 )
         for task in tasks:
             m = recipe.evaluate_params(cfg, algorithm, params, task)
