@@ -96,6 +96,7 @@ from c3f.envs.skirmish.policies import scripted_references  # noqa: E402
 from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
 from c3f.evaluation import bootstrap_ci  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
+from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
 from c3f.recipes import parse_recipe_config, require, require_multiples  # noqa: E402
@@ -158,6 +159,13 @@ class Config:
     alpha: float = 0.01  # MAML inner rate, eq. (4)
     beta_utility: float = 0.002  # outer rate of the encoder and utility module, eq. (5)
     beta_payoff: float = 0.0016  # outer rate of DCG's payoff module, eq. (5)
+    meta_updates: int = 1  # steps of eq. (5), each on fresh support and query batches
+    # what the meta-update's TD losses bootstrap from: "self" (the parameters they are evaluated
+    # at) or "sub-task" (each meta-training run's own trained network, frozen). On the 1000-battle
+    # runs "self" diverges at outer rates that move the mean at all, while "sub-task" with
+    # --beta-utility 0.1 --beta-payoff 0.08 --meta-updates 50 lowers the TD loss on both
+    # meta-training replays (docs/skirmish/fig6_2s3z_m1000/)
+    meta_targets: str = "self"
     anchor: bool = True  # run the TorchRL anchor on every held-out setting
     anchor_frames: int = 1600  # the anchor's training frames (multiples of its 800-frame poll)
     anchor_eval_every_frames: int = 800
@@ -265,6 +273,9 @@ def parse_config(argv: list[str] | None = None) -> Config:
         )
     require(parser, cfg, "unit_interval", "fine_tune_eps_start")
     require(parser, cfg, "nonnegative_real", "alpha", "beta_utility", "beta_payoff")
+    require(parser, cfg, "positive_int", "meta_updates")
+    if cfg.meta_targets not in META_TARGETS:
+        parser.error(f"--meta-targets {cfg.meta_targets!r}; expected one of {list(META_TARGETS)}")
     return cfg
 
 
@@ -308,7 +319,13 @@ def seed_list(cfg: Config) -> list[int]:
 ANCHOR_SETTINGS = ("anchor_frames", "anchor_eval_every_frames", "eval_battles", "episode_limit")
 
 
+#: Settings added after runs were made, with the value those runs had: they enter the run
+#: folder's hash only when set to another value, so the earlier runs keep their folders.
+LATER_SETTINGS = {"meta_updates": 1, "meta_targets": "self"}
+
+
 def _digest(settings: dict) -> str:
+    settings = {k: v for k, v in settings.items() if k not in LATER_SETTINGS or v != LATER_SETTINGS[k]}
     return hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
 
 
@@ -382,6 +399,8 @@ def make_learner(cfg: Config, sequence: str, seed: int, algorithm: str) -> MetaL
         rates=MetaRates(alpha=cfg.alpha, beta=cfg.beta_utility, groups={"payoff": cfg.beta_payoff}),
         meta_train_episodes=cfg.meta_train_episodes,
         meta_test_episodes=cfg.meta_test_episodes,
+        meta_updates=cfg.meta_updates,
+        meta_targets=cfg.meta_targets,
         support_batch_episodes=cfg.meta_batch_episodes,
         query_batch_episodes=cfg.meta_batch_episodes,
         eval_every=cfg.eval_every,

@@ -2,6 +2,8 @@
 verdict against hand-made outcomes, and bad flags."""
 
 import csv
+import dataclasses
+import hashlib
 import json
 import subprocess
 import sys
@@ -166,6 +168,8 @@ def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
         (["--episode-limit", "-1"], "--episode-limit -1; expected an int >= 0"),
         (["--checkpoint-every", "-1"], "--checkpoint-every -1; expected an int >= 0"),
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in [0, 1]"),
+        (["--meta-targets", "target"], "--meta-targets 'target'; expected one of ['self', 'sub-task']"),
+        (["--meta-updates", "0"], "--meta-updates 0"),
         (
             ["--methods", "none", "--no-anchor"],
             "expected sequences, seeds and at least one method or the anchor",
@@ -194,6 +198,38 @@ def test_the_methods_runs_and_the_anchors_are_kept_apart():
     assert recipe.anchor_dir(base) != recipe.anchor_dir(with_anchor)
     assert recipe.anchor_dir(base) == recipe.anchor_dir(other_training)
     assert recipe.anchor_dir(base) != recipe.anchor_dir(recipe.parse_config(["--eval-battles", "4"]))
+
+
+def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise():
+    """A run made before --meta-updates and --meta-targets existed had 1 and "self": with those
+    values its folder's hash is the one computed without them; another value is another folder,
+    and the learner gets the values."""
+    base = recipe.parse_config([])
+    settings = dataclasses.asdict(base)
+    skip = {
+        "sequences",
+        "methods",
+        "seeds",
+        "outdir",
+        "threads",
+        "checkpoint_every",
+        "bootstrap_resamples",
+        "paper",
+        "anchor",
+        "anchor_frames",
+        "anchor_eval_every_frames",
+        "meta_updates",
+        "meta_targets",
+    }
+    before = hashlib.sha1(
+        json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
+    ).hexdigest()[:10]
+    assert recipe.run_dir(base).name == before
+    for flag, value in (("--meta-updates", "50"), ("--meta-targets", "sub-task")):
+        other = recipe.parse_config([flag, value])
+        assert recipe.run_dir(other) != recipe.run_dir(base)
+        learner = recipe.make_learner(other, recipe.EASIEST, 0, "dcg")
+        assert str(getattr(learner, flag[2:].replace("-", "_"))) == value
 
 
 def test_runs_checkpoint_at_every_evaluation_unless_told_otherwise():

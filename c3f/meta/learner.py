@@ -66,6 +66,16 @@ __all__ = ["FineTuneResult", "MetaLearner", "MetaResult", "TransferResult"]
 _META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT, _INIT, _SCRATCH = range(8)
 
 
+#: What the MAML losses of the meta-update bootstrap from (``MetaLearner(meta_targets=...)``).
+META_TARGETS = ("self", "sub-task")
+
+
+def _check_meta_targets(name: str, value: Any) -> str:
+    if value not in META_TARGETS:
+        raise ValueError(f"{name}={value!r}; expected one of {list(META_TARGETS)}")
+    return value
+
+
 def _optional_positive(name: str, value: Any) -> int | None:
     return None if value is None else positive_int(name, value)
 
@@ -236,8 +246,13 @@ class MetaLearner:
     query_batch_episodes`` distinct episodes are drawn from that sub-task's replay buffer (torch
     global RNG, seeded from ``(seed, meta-update)``) and split into a support and a query batch
     (disjoint). The losses are the algorithm's (e.g. :class:`~c3f.objectives.DCGLoss`), built by
-    ``algorithm.build`` on the first meta-training task's env; each loss bootstraps from the parameters it is evaluated at
-    (``target_params=None``: the sub-tasks' target networks are not kept by the runs).
+    ``algorithm.build`` on the first meta-training task's env. What each loss bootstraps from is
+    ``meta_targets``: ``"self"`` (default), the parameters it is evaluated at, without gradient (the
+    TD target moves with every step, a semi-gradient); ``"sub-task"``, sub-task ``i``'s trained
+    network ``theta_i``, frozen (``MetaTask.target_params``): each sub-task's loss is then a
+    regression onto the values its own run learned. On the skirmish battles steps of the first
+    kind diverge at rates where those of the second lower both kinds of TD loss on every
+    meta-training replay (``docs/skirmish/fig6_2s3z_m1000/``).
 
     **multitask (ablation).** Joint training, no meta-update: one network is trained on all
     meta-training sub-tasks at once (:class:`~c3f.meta.SubTaskTrainer` given the task list:
@@ -266,6 +281,8 @@ class MetaLearner:
         support_batch_episodes, query_batch_episodes: MAML batch sizes in episodes (default: the
             trainer's ``batch_episodes``).
         inner_steps: MAML inner steps of eq. (4) (default 1).
+        meta_targets: what the MAML losses bootstrap from: ``"self"`` (default) or ``"sub-task"``
+            (see "MAML batches" above).
         max_grad_norm: MAML's gradient-norm clip of every inner gradient and every task's query
             gradient (default 10.0, the trainer's ``grad_clip`` default; None: plain, unclipped
             MAML, see :func:`~c3f.meta.maml_meta_gradient`).
@@ -317,6 +334,7 @@ class MetaLearner:
         support_batch_episodes: int | None = None,
         query_batch_episodes: int | None = None,
         inner_steps: int = 1,
+        meta_targets: str = "self",
         max_grad_norm: float | None = 10.0,
         eval_every: int = 10,
         eval_episodes: int = 5,
@@ -363,6 +381,7 @@ class MetaLearner:
         self.support_batch_episodes = _optional_positive("support_batch_episodes", support_batch_episodes)
         self.query_batch_episodes = _optional_positive("query_batch_episodes", query_batch_episodes)
         self.inner_steps = positive_int("inner_steps", inner_steps)
+        self.meta_targets = _check_meta_targets("meta_targets", meta_targets)
         if max_grad_norm is not None and not (is_real(max_grad_norm) and max_grad_norm > 0):
             raise ValueError(f"max_grad_norm={max_grad_norm!r}; expected None or a finite float > 0")
         self.max_grad_norm = max_grad_norm
@@ -545,21 +564,27 @@ class MetaLearner:
 
     # -- phase 2 ----------------------------------------------------------------------------------
     def meta_update(
-        self, results: Sequence[RunResult], mode: MetaMode | str | None = None, rates: MetaRates | None = None
+        self,
+        results: Sequence[RunResult],
+        mode: MetaMode | str | None = None,
+        rates: MetaRates | None = None,
+        targets: str | None = None,
     ) -> TensorDict:
         """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps of
-        ``mode`` (default: the learner's) with ``rates`` (default: the learner's). How far the
-        steps moved ``theta_m`` from the mean (L2, per parameter group and ``all``) is shown on the
-        progress line and, for the learner's own rates, logged under
-        ``meta_update/moved_from_mean/<group>`` (other rates are a question asked of the runs,
-        e.g. which rates to choose, not part of the run's record)."""
+        ``mode`` (default: the learner's) with ``rates`` and MAML losses bootstrapped from
+        ``targets`` (``"self"`` or ``"sub-task"``; defaults: the learner's ``rates`` and
+        ``meta_targets``). How far the steps moved ``theta_m`` from the mean (L2, per parameter
+        group and ``all``) is shown on the progress line and, for the learner's own settings,
+        logged under ``meta_update/moved_from_mean/<group>`` (other settings are a question asked
+        of the runs, e.g. which rates to choose, not part of the run's record)."""
         mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
-        own_rates = rates is None
-        rates = self.rates if own_rates else rates
+        own_settings = rates is None and targets is None
+        rates = self.rates if rates is None else rates
         if not isinstance(rates, MetaRates):
             raise ValueError(f"rates is a {type(rates).__name__}; expected a MetaRates or None")
+        targets = self.meta_targets if targets is None else _check_meta_targets("targets", targets)
         task_params = [r.params for r in results]
         theta = mean = _mean_params(task_params)
         with _seeded(derive_seed(self.seed, _META_UPDATE)):
@@ -574,7 +599,12 @@ class MetaLearner:
             for _ in range(self.meta_updates):
                 tasks = None
                 if mode.uses_meta_gradient:
-                    tasks = [self._support_query(r, i, n_support, n_query) for i, r in enumerate(results)]
+                    tasks = [
+                        self._support_query(
+                            r, i, n_support, n_query, r.params if targets == "sub-task" else None
+                        )
+                        for i, r in enumerate(results)
+                    ]
                 theta = meta_step(
                     mode,
                     theta,
@@ -589,7 +619,7 @@ class MetaLearner:
                 moved = distance_by_group(theta, mean, groups)
                 bar.set_postfix({"moved_from_mean": f"{moved['all']:.3g}"}, refresh=False)
                 bar.update(1)
-        if own_rates:
+        if own_settings:
             for group, value in moved.items():
                 self._log("meta_update", f"moved_from_mean/{group}", [value])
         return theta
@@ -613,7 +643,9 @@ class MetaLearner:
         return n_support, n_query
 
     @staticmethod
-    def _support_query(result: RunResult, i: int, n_support: int, n_query: int) -> MetaTask:
+    def _support_query(
+        result: RunResult, i: int, n_support: int, n_query: int, target_params: TensorDictBase | None
+    ) -> MetaTask:
         buffer = result.replay_buffer
         if n_support + n_query > len(buffer):
             raise ValueError(
@@ -622,7 +654,7 @@ class MetaLearner:
             )
         # Distinct episodes, [S + Q, T], drawn as the buffer's sampler draws (torch global RNG).
         batch = buffer[torch.randperm(len(buffer))[: n_support + n_query]]
-        return MetaTask(batch[:n_support], batch[n_support:])
+        return MetaTask(batch[:n_support], batch[n_support:], target_params)
 
     # -- phase 3 ----------------------------------------------------------------------------------
     @property

@@ -12,11 +12,14 @@ from c3f.envs import TaskSequence, make_task, task_sequence
 from c3f.meta import (
     MetaLearner,
     MetaRates,
+    MetaTask,
     SubTaskTrainer,
     TrainerConfig,
     derive_seed,
     parameter_group_map,
 )
+from c3f.meta.learner import _META_UPDATE
+from c3f.meta.maml import meta_step
 
 TINY = {"hidden_size": 8, "eps_anneal_steps": 20}
 TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
@@ -146,6 +149,45 @@ def test_other_rates_give_their_meta_policy_and_leave_the_runs_log_alone(tmp_pat
     assert [p.read_text() for p in logged] == before  # only the learner's own rates are logged
     with pytest.raises(ValueError, match="rates is a float; expected a MetaRates or None"):
         learner.meta_update(results, rates=0.5)
+
+
+@pytest.mark.parametrize("mode", ["maml", "fomaml"])
+def test_sub_task_targets_bootstrap_each_sub_task_s_losses_from_its_own_run(mode):
+    # The oracle restates the meta-update: the mean, then meta_updates steps of meta_step on batches
+    # drawn as the learner draws them, each task's MetaTask carrying its own run's parameters.
+    # Navigation: episodes of 4 steps bootstrap (a matrix game's one step never does).
+    rates = MetaRates(alpha=0.1, beta=0.5)
+    seq = TaskSequence("navigation", 1, (_nav("I"), _nav("II")), _nav("IV"))
+    learner = _learner(seq, mode=mode, rates=rates, meta_updates=2, meta_targets="sub-task")
+    results = learner.meta_train()
+    meta = learner.meta_update(results)
+    loss = learner.algorithm.build(learner.train_tasks[0].make_env()).loss
+    keys = list(results[0].params.keys(True, True))
+    theta = TensorDict({k: torch.stack([r.params[k] for r in results]).mean(0) for k in keys}, [])
+    groups = parameter_group_map(loss, theta)
+    torch.manual_seed(derive_seed(3, _META_UPDATE, 1))
+    for _ in range(2):
+        tasks = []
+        for r in results:
+            batch = r.replay_buffer[torch.randperm(len(r.replay_buffer))[:4]]
+            tasks.append(MetaTask(batch[:2], batch[2:], r.params))
+        theta = meta_step(
+            mode,
+            theta,
+            rates.with_defaults({"payoff": 0.4}),
+            groups,
+            loss=loss,
+            tasks=tasks,
+            max_grad_norm=10.0,
+        )
+    assert all(torch.allclose(meta[k], theta[k], rtol=1e-5, atol=1e-7) for k in keys)
+    # the learner's own targets, or the override of one call; the two kinds differ
+    self_targeted = _learner(seq, mode=mode, rates=rates, meta_updates=2)
+    assert _equal(self_targeted.meta_update(results, targets="sub-task"), meta)
+    other = self_targeted.meta_update(results)
+    assert max(float((other[k] - meta[k]).abs().max()) for k in keys) > 1e-4
+    with pytest.raises(ValueError, match=re.escape("targets='own'; expected one of ['self', 'sub-task']")):
+        self_targeted.meta_update(results, targets="own")
 
 
 def test_transfer_initial_params_are_the_first_transfer_runs_start_and_not_theta_0(tmp_path):
@@ -477,6 +519,7 @@ def test_sequential_transfer_chains_the_runs():
         ({"rates": 0.1}, "rates=0.1"),
         ({"workers": 0}, "workers=0"),
         ({"max_grad_norm": 0.0}, "max_grad_norm=0.0"),
+        ({"meta_targets": "target"}, "meta_targets='target'; expected one of \\['self', 'sub-task'\\]"),
         ({"progress": "yes"}, "progress='yes'"),
         ({"wandb": 1}, "wandb=1"),
         ({"fine_tune_algorithm": 3}, "fine_tune_algorithm=3"),
