@@ -23,9 +23,12 @@ meta-training runs have finished, two more things are there:
 * a column per meta-training setting with each network's TD loss on 64 battles of C3F's run on
   that setting (drawn from its replay with a fixed generator; the loss each run trains on, its
   target the network itself, as in the meta-update);
-* with ``--outer-rates 0.1,1`` (this script's one flag of its own), a row per outer rate
-  ``beta_u``: the meta policy the same runs give with that rate (``beta_p`` in the run's ratio
-  to ``beta_u``, the run's ``alpha`` and number of steps), for choosing rates on the
+* the same TD losses with each setting's own C3F run, frozen, as the target network (what the
+  meta-update of ``--meta-targets sub-task`` lowers);
+* with ``--outer-rates 0.1,1`` (a flag of this script), a row per outer rate ``beta_u``: the
+  meta policy the same runs give with that rate (``beta_p`` in the run's ratio to ``beta_u``,
+  the run's ``alpha``), ``--outer-steps`` steps of ``--outer-targets`` targets (defaults: the
+  run's ``--meta-updates`` and ``--meta-targets``), for choosing the meta-update on the
   meta-training settings rather than on the held-out one.
 
     python examples/c3f_skirmish_starts.py --seeds 0,1,2 --meta-train-episodes 400 \\
@@ -50,7 +53,7 @@ import c3f_skirmish as recipe  # noqa: E402  (the sibling recipe whose runs this
 from c3f.checkpoint import read_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.meta import MetaRates, distance_by_group, parameter_group_map  # noqa: E402
-from c3f.meta.learner import MetaLearner  # noqa: E402
+from c3f.meta.learner import META_TARGETS, MetaLearner  # noqa: E402
 
 ALGORITHM = "dcg"  # C3F and DCG-transfer share a learner (and its run folder)
 TD_BATTLES = 64  # replay battles per meta-training setting for the TD-loss columns
@@ -89,9 +92,15 @@ def outer_rate_list(parser: argparse.ArgumentParser, text: str) -> list[float]:
 
 
 def starts(
-    cfg: recipe.Config, sequence: str, seed: int, outer_rates: list[float] = ()
+    cfg: recipe.Config,
+    sequence: str,
+    seed: int,
+    outer_rates: list[float] = (),
+    outer_targets: str | None = None,
+    outer_steps: int | None = None,
 ) -> tuple[list[dict], list[str]]:
-    """The rows of one sequence and seed, and the networks missing from them."""
+    """The rows of one sequence and seed, and the networks missing from them (``outer_targets``
+    and ``outer_steps`` of the ``outer_rates`` rows: None, the run's)."""
     learner = recipe.make_learner(cfg, sequence, seed, ALGORITHM)
     if not (learner.workdir / "checkpoints").is_dir():
         return [], [f"every network (no run in {learner.workdir})"]
@@ -134,11 +143,16 @@ def starts(
             for r in results
         ]
         ratio = cfg.beta_payoff / cfg.beta_utility if cfg.beta_utility else 0.0
+        targets = cfg.meta_targets if outer_targets is None else outer_targets
+        steps = cfg.meta_updates if outer_steps is None else outer_steps
+        learner.meta_updates = steps  # this script's own learner: its meta-updates ask, train nothing
+        suffix = "" if targets == cfg.meta_targets else f", {targets} targets"
+        suffix += "" if steps == cfg.meta_updates else f", {steps} steps"
         for beta in outer_rates:
             rates = MetaRates(alpha=cfg.alpha, beta=beta, groups={"payoff": beta * ratio})
-            theta = learner.meta_update(results, rates=rates)
+            theta = learner.meta_update(results, rates=rates, targets=targets)
             networks.append(
-                (f"C3F meta policy, beta_u {beta:g}", theta, theta_0, f"{distance(theta, mean):.4g}")
+                (f"C3F meta policy, beta_u {beta:g}{suffix}", theta, theta_0, f"{distance(theta, mean):.4g}")
             )
     elif outer_rates:
         missing.append("the meta policies of --outer-rates (C3F's meta-training runs)")
@@ -163,6 +177,10 @@ def starts(
                 row[f"TD loss {task.name}"] = (
                     f"{float(loss.functional_loss(batch, params, None)['loss']):.4g}"
                 )
+            for task, batch, run in zip(learner.train_tasks, td_batches, c3f_runs, strict=False):
+                row[f"TD loss {task.name}, its run's targets"] = (
+                    f"{float(loss.functional_loss(batch, params, run)['loss']):.4g}"
+                )
         for task in tasks:
             m = recipe.evaluate_params(cfg, algorithm, params, task)
             row[task.name] = f"{m['win']:.2f} / {m['ally_hp_loss']:.2f}"
@@ -173,7 +191,8 @@ def starts(
 def main(argv: list[str] | None = None) -> None:
     quiet_third_party_logs()
     own = argparse.ArgumentParser(
-        add_help=False, usage="%(prog)s [--outer-rates RATES] [c3f_skirmish.py flags]"
+        add_help=False,
+        usage="%(prog)s [--outer-rates RATES] [--outer-targets T] [--outer-steps N] [c3f_skirmish.py flags]",
     )
     own.add_argument(
         "--outer-rates",
@@ -182,10 +201,25 @@ def main(argv: list[str] | None = None) -> None:
         help="comma-separated outer rates beta_u: a row each with the meta policy that C3F's finished "
         "meta-training runs give under it (beta_p in the run's ratio to beta_u)",
     )
+    own.add_argument(
+        "--outer-targets",
+        choices=META_TARGETS,
+        default=None,
+        help="what the meta-updates of the --outer-rates rows bootstrap from (default: the run's --meta-targets)",
+    )
+    own.add_argument(
+        "--outer-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="meta-update steps of the --outer-rates rows (default: the run's --meta-updates)",
+    )
     known, rest = own.parse_known_args(argv)
     if "-h" in rest or "--help" in rest:
-        own.print_help()  # this script's flag, then the recipe's
+        own.print_help()  # this script's flags, then the recipe's
     outer_rates = outer_rate_list(own, known.outer_rates)
+    if known.outer_steps is not None and known.outer_steps < 1:
+        own.error(f"--outer-steps {known.outer_steps}; expected an int >= 1")
     cfg = recipe.parse_config(rest)
     torch.set_num_threads(cfg.threads)
     lines = [
@@ -195,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     for sequence in recipe.sequence_list(cfg):
         for seed in recipe.seed_list(cfg):
-            rows, missing = starts(cfg, sequence, seed, outer_rates)
+            rows, missing = starts(cfg, sequence, seed, outer_rates, known.outer_targets, known.outer_steps)
             lines.append(f"## {sequence}, seed {seed}")
             lines.append("")
             if rows:

@@ -60,6 +60,11 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
     assert float(rows["C3F meta policy, beta_u 0.5"][1]) > float(rows["C3F meta policy"][1])
     header = next(line for line in text.splitlines() if line.startswith("| network"))
     assert "| TD loss 3s2z_vs_3s2z | TD loss 1s4z_vs_1s4z |" in header
+    assert "| TD loss 3s2z_vs_3s2z, its run's targets | TD loss 1s4z_vs_1s4z, its run's targets |" in header
+    # a run bootstrapped from itself: its two TD losses on its own setting are one loss
+    assert rows["C3F run on 3s2z_vs_3s2z"][2] == rows["C3F run on 3s2z_vs_3s2z"][4]
+    assert rows["C3F run on 1s4z_vs_1s4z"][3] == rows["C3F run on 1s4z_vs_1s4z"][5]
+    assert rows["their mean"][2] != rows["their mean"][4]
     assert rows["theta_0"][0] == rows["DCG-transfer init"][0] == "0"
     # the distances, against the checkpoints read here
     cfg = starts.recipe.parse_config(args)
@@ -80,8 +85,8 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
     # every TD loss is a loss; every battle cell a win rate over 3 battles (a multiple of 1/3) /
     # the health lost, in [0, 1]
     for cells in rows.values():
-        assert all(float(cell) >= 0 for cell in cells[2:4])
-        for cell in cells[4:]:
+        assert all(float(cell) >= 0 for cell in cells[2:6])
+        for cell in cells[6:]:
             win, lost = (float(x) for x in cell.split(" / "))
             assert round(win * 3, 2) in (0.0, 1.0, 2.0, 3.0) and 0 <= lost <= 1
     # theta_0's battles are those of the untrained network the recipe evaluates
@@ -90,6 +95,10 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
     )
     assert rows["theta_0"][-1] == f"{untrained['win']:.2f} / {untrained['ally_hp_loss']:.2f}"
     assert (tmp_path / "starts.md").read_text().strip() == text.strip()
+    # other targets and steps for the --outer-rates rows: named so, another network
+    starts.main(["--outer-rates", "0.5", "--outer-targets", "sub-task", "--outer-steps", "2", *args])
+    other = _rows(capsys.readouterr().out)["C3F meta policy, beta_u 0.5, sub-task targets, 2 steps"]
+    assert other[1] != rows["C3F meta policy, beta_u 0.5"][1]
 
 
 def test_no_run_is_a_line_saying_so(tmp_path, capsys):
@@ -101,7 +110,15 @@ def test_no_run_is_a_line_saying_so(tmp_path, capsys):
     assert not (tmp_path / "runs").exists()  # nothing made on the way
 
 
-def test_bad_outer_rates_are_refused_naming_the_flag(capsys):
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--outer-rates", "0.1,-1"], "--outer-rates 0.1,-1: '-1' is not a float >= 0; expected e.g. 0.1,1"),
+        (["--outer-steps", "0"], "--outer-steps 0; expected an int >= 1"),
+        (["--outer-targets", "own"], "argument --outer-targets: invalid choice: 'own'"),
+    ],
+)
+def test_bad_outer_flags_are_refused_naming_the_flag(flags, message, capsys):
     with pytest.raises(SystemExit):
-        load_recipe("c3f_skirmish_starts").main(["--outer-rates", "0.1,-1", *TINY])
-    assert "--outer-rates 0.1,-1: '-1' is not a float >= 0; expected e.g. 0.1,1" in capsys.readouterr().err
+        load_recipe("c3f_skirmish_starts").main([*flags, *TINY])
+    assert message in capsys.readouterr().err
