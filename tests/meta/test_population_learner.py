@@ -136,6 +136,17 @@ def test_the_meta_update_runs_per_member_on_its_own_runs(mode):
     assert not all(torch.equal(thetas[1].get(k), v) for k, v in pooled.items(True, True))
 
 
+def test_a_population_s_members_take_its_meta_targets():
+    pop = population([3, 7], meta_targets="sub-task")
+    runs = pop.meta_train()
+    thetas = pop.meta_update(runs)
+    for s, seed in enumerate([3, 7]):
+        expected = member_learner(seed).meta_update(runs[s], targets="sub-task")
+        assert all(torch.equal(thetas[s].get(k), v) for k, v in expected.items(True, True))
+    own = member_learner(7).meta_update(runs[1])  # self-targeted: another meta policy
+    assert not all(torch.equal(thetas[1].get(k), v) for k, v in own.items(True, True))
+
+
 def test_fine_tuning_evaluates_each_member_with_its_own_evaluation_worlds():
     pop = population([3, 7])
     inits = pop.initial_params()
