@@ -329,28 +329,28 @@ def _digest(settings: dict) -> str:
     return hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
 
 
+#: The settings that are not the methods' training settings: what is run (sequences, methods,
+#: seeds: adding some reuses the rest), where and how fast, the read-back, and the anchor's.
+NOT_TRAINING_SETTINGS = (
+    "sequences",
+    "methods",
+    "seeds",
+    "outdir",
+    "threads",
+    "checkpoint_every",
+    "bootstrap_resamples",
+    "paper",
+    "anchor",
+    "anchor_frames",
+    "anchor_eval_every_frames",
+)
+
+
 def run_dir(cfg: Config) -> Path:
     """``outdir/runs/<hash of the methods' training settings>``: reruns resume, changed settings
-    start afresh (the sequences, methods and seeds run are not training settings, nor are the
-    anchor's: adding some reuses the rest)."""
-    skip = (
-        "sequences",
-        "methods",
-        "seeds",
-        "outdir",
-        "threads",
-        "checkpoint_every",
-        "bootstrap_resamples",
-        "paper",
-        "anchor",
-        "anchor_frames",
-        "anchor_eval_every_frames",
-    )
-    return (
-        Path(cfg.outdir)
-        / "runs"
-        / _digest({k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip})
-    )
+    start afresh."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in NOT_TRAINING_SETTINGS}
+    return Path(cfg.outdir) / "runs" / _digest(settings)
 
 
 def anchor_dir(cfg: Config) -> Path:

@@ -206,21 +206,7 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
     and the learner gets the values."""
     base = recipe.parse_config([])
     settings = dataclasses.asdict(base)
-    skip = {
-        "sequences",
-        "methods",
-        "seeds",
-        "outdir",
-        "threads",
-        "checkpoint_every",
-        "bootstrap_resamples",
-        "paper",
-        "anchor",
-        "anchor_frames",
-        "anchor_eval_every_frames",
-        "meta_updates",
-        "meta_targets",
-    }
+    skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets"}
     before = hashlib.sha1(
         json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
     ).hexdigest()[:10]
