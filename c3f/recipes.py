@@ -22,10 +22,13 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import hashlib
 import inspect
 import io
+import json
 import textwrap
 import tokenize
+from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from c3f._checks import FIELD_KINDS
@@ -128,3 +131,23 @@ def require_multiples(parser: argparse.ArgumentParser, cfg: Any, of: str, *names
             parser.error(
                 f"{flag(name)} {getattr(cfg, name)}; expected a multiple of {flag(of)} {getattr(cfg, of)}"
             )
+
+
+#: Settings the recipes gained after runs had been made, with the value those runs had: they
+#: enter a run folder's name (:func:`settings_digest`) only when set to another value.
+LATER_SETTINGS: dict[str, Any] = {"meta_updates": 1, "meta_targets": "self"}
+
+
+def settings_digest(settings: Mapping[str, Any]) -> str:
+    """A run folder's name: 10 hex digits of the SHA-1 of ``settings`` as sorted JSON, without the
+    :data:`LATER_SETTINGS` that hold their earlier value (so the runs made before a setting existed
+    keep their folder, and the others get their own).
+
+    Examples:
+        >>> settings_digest({"episodes": 200}) == settings_digest({"episodes": 200, "meta_updates": 1})
+        True
+        >>> settings_digest({"episodes": 200}) == settings_digest({"episodes": 200, "meta_updates": 50})
+        False
+    """
+    kept = {k: v for k, v in settings.items() if k not in LATER_SETTINGS or v != LATER_SETTINGS[k]}
+    return hashlib.sha1(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:10]

@@ -69,8 +69,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
-import json
 import math
 import multiprocessing
 import signal
@@ -99,9 +97,10 @@ from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
 from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, PopulationMetaLearner, TrainerConfig  # noqa: E402
+from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
 from c3f.protocols import Method, ProtocolResult  # noqa: E402
-from c3f.recipes import parse_recipe_config, require, require_multiples  # noqa: E402
+from c3f.recipes import parse_recipe_config, require, require_multiples, settings_digest  # noqa: E402
 from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested  # noqa: E402
 
 #: Every method by its label (the table's rows, the figures' legends).
@@ -164,6 +163,10 @@ class Config:
     alpha: float = 0.01  # MAML inner rate, eq. (4)
     beta_utility: float = 0.002  # outer rate of every module group (DCG: the utility module and encoder)
     beta_payoff: float = 0.0016  # outer rate of DCG's payoff module ("a little smaller")
+    meta_updates: int = 1  # steps of eq. (5), each on fresh support and query batches
+    # what the meta-update's TD losses bootstrap from: "self" (the parameters they are evaluated
+    # at) or "sub-task" (each meta-training run's own trained network, frozen; see MetaLearner)
+    meta_targets: str = "self"
     bootstrap_resamples: int = 10_000
     checkpoint_every: int = 10  # episodes between the checkpoints of every training run
     outdir: str = "runs/c3f_navigation"
@@ -241,6 +244,9 @@ def parse_config(argv: list[str] | None = None) -> Config:
     if cfg.max_steps < 0:
         parser.error(f"--max-steps {cfg.max_steps}; expected an int >= 0 (0: the tasks' own episode length)")
     require(parser, cfg, "nonnegative_real", "alpha", "beta_utility", "beta_payoff")
+    require(parser, cfg, "positive_int", "meta_updates")
+    if cfg.meta_targets not in META_TARGETS:
+        parser.error(f"--meta-targets {cfg.meta_targets!r}; expected one of {list(META_TARGETS)}")
     try:
         seeds = seed_list(cfg)
     except ValueError:
@@ -346,8 +352,7 @@ def run_dir(cfg: Config) -> Path:
             "population",  # in the run folders' names instead (seed<s> / population<s>-<t>-...)
         )
     }
-    digest = hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:10]
-    return Path(cfg.outdir) / "runs" / digest
+    return Path(cfg.outdir) / "runs" / settings_digest(keep)
 
 
 def _learner_settings(cfg: Config, sequence: int, algorithm: str) -> dict:
@@ -358,6 +363,8 @@ def _learner_settings(cfg: Config, sequence: int, algorithm: str) -> dict:
         rates=MetaRates(alpha=cfg.alpha, beta=cfg.beta_utility, groups={"payoff": cfg.beta_payoff}),
         meta_train_episodes=cfg.meta_train_episodes,
         meta_test_episodes=cfg.meta_test_episodes,
+        meta_updates=cfg.meta_updates,
+        meta_targets=cfg.meta_targets,
         support_batch_episodes=cfg.meta_batch_episodes,
         query_batch_episodes=cfg.meta_batch_episodes,
         eval_every=cfg.eval_every,

@@ -73,7 +73,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import json
 import sys
 from dataclasses import dataclass
@@ -99,7 +98,7 @@ from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
-from c3f.recipes import parse_recipe_config, require, require_multiples  # noqa: E402
+from c3f.recipes import parse_recipe_config, require, require_multiples, settings_digest  # noqa: E402
 
 #: Fig. 6's methods by label. RODE clusters its roles after 50,000 env steps of a run (its
 #: default, RODE's): before, it acts on equal action values, so short budgets leave it there.
@@ -155,7 +154,8 @@ class Config:
     # The meta-update rates of the navigation recipe (chosen there, not tuned on the battles). On
     # the "4 x 8" battles they move the meta policy about 2e-4 from the sub-tasks' mean, and larger
     # outer rates raise its TD loss on the meta-training replays (docs/skirmish/fig6_2s3z_4x8/):
-    # there C3F is, in effect, that mean. examples/c3f_skirmish_starts.py --outer-rates measures it.
+    # with them C3F is, in effect, that mean. examples/c3f_skirmish_starts.py --outer-rates measures
+    # it. With --meta-targets sub-task, see below.
     alpha: float = 0.01  # MAML inner rate, eq. (4)
     beta_utility: float = 0.002  # outer rate of the encoder and utility module, eq. (5)
     beta_payoff: float = 0.0016  # outer rate of DCG's payoff module, eq. (5)
@@ -319,16 +319,6 @@ def seed_list(cfg: Config) -> list[int]:
 ANCHOR_SETTINGS = ("anchor_frames", "anchor_eval_every_frames", "eval_battles", "episode_limit")
 
 
-#: Settings added after runs were made, with the value those runs had: they enter the run
-#: folder's hash only when set to another value, so the earlier runs keep their folders.
-LATER_SETTINGS = {"meta_updates": 1, "meta_targets": "self"}
-
-
-def _digest(settings: dict) -> str:
-    settings = {k: v for k, v in settings.items() if k not in LATER_SETTINGS or v != LATER_SETTINGS[k]}
-    return hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
-
-
 #: The settings that are not the methods' training settings: what is run (sequences, methods,
 #: seeds: adding some reuses the rest), where and how fast, the read-back, and the anchor's.
 NOT_TRAINING_SETTINGS = (
@@ -350,12 +340,14 @@ def run_dir(cfg: Config) -> Path:
     """``outdir/runs/<hash of the methods' training settings>``: reruns resume, changed settings
     start afresh."""
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in NOT_TRAINING_SETTINGS}
-    return Path(cfg.outdir) / "runs" / _digest(settings)
+    return Path(cfg.outdir) / "runs" / settings_digest(settings)
 
 
 def anchor_dir(cfg: Config) -> Path:
     """``outdir/runs/anchor-<hash of the anchor's settings>``."""
-    return Path(cfg.outdir) / "runs" / f"anchor-{_digest({k: getattr(cfg, k) for k in ANCHOR_SETTINGS})}"
+    return (
+        Path(cfg.outdir) / "runs" / f"anchor-{settings_digest({k: getattr(cfg, k) for k in ANCHOR_SETTINGS})}"
+    )
 
 
 def _folder(sequence: str) -> str:

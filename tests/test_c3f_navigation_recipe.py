@@ -280,6 +280,8 @@ def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path
         (["--sequences", "x"], "--sequences 'x'; expected comma-separated sequences in 1..4"),
         (["--methods", "C3F,PPO"], "--methods 'C3F,PPO'; expected 'all', 'table1' or comma-separated labels"),
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in"),
+        (["--meta-targets", "target"], "--meta-targets 'target'; expected one of ['self', 'sub-task']"),
+        (["--meta-updates", "0"], "--meta-updates 0"),
         (
             ["--meta-train-episodes", "25"],
             "--meta-train-episodes 25; expected a multiple of --episodes-per-poll 10",
@@ -292,3 +294,14 @@ def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path
 )
 def test_bad_flags_are_refused_with_the_flag_and_its_value(argv, message, capsys):
     assert message in refusal("c3f_navigation", argv, capsys)
+
+
+def test_the_meta_update_flags_reach_the_learner_and_name_their_own_runs():
+    recipe = load_recipe("c3f_navigation")
+    base = recipe.parse_config([])
+    other = recipe.parse_config(["--meta-targets", "sub-task", "--meta-updates", "5"])
+    learner = recipe.make_learner(other, 1, 0, "dcg")
+    assert (learner.meta_targets, learner.meta_updates) == ("sub-task", 5)
+    default = recipe.make_learner(base, 1, 0, "dcg")
+    assert (default.meta_targets, default.meta_updates) == ("self", 1)
+    assert recipe.run_dir(other) != recipe.run_dir(base)

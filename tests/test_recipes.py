@@ -2,11 +2,12 @@
 under the given flags, and refusals that name the flag, its value and what was expected."""
 
 import dataclasses
+import hashlib
 
 import pytest
 from recipe_modules import load_recipe
 
-from c3f.recipes import field_comments, parse_recipe_config, require, require_multiples
+from c3f.recipes import field_comments, parse_recipe_config, require, require_multiples, settings_digest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,3 +126,12 @@ def test_the_skirmish_recipes_help_documents_its_flags(capsys):
         "--meta-train-episodes META_TRAIN_EPISODES battles per meta-training setting (default: 16; --paper: 1000)"
         in text
     )
+
+
+def test_settings_digest_leaves_out_later_settings_only_at_their_earlier_value():
+    # hand-computed: the SHA-1 of the sorted JSON of what is kept
+    expected = hashlib.sha1(b'{"a": 1, "b": "x"}').hexdigest()[:10]
+    assert settings_digest({"b": "x", "a": 1}) == expected
+    assert settings_digest({"b": "x", "a": 1, "meta_updates": 1, "meta_targets": "self"}) == expected
+    moved = hashlib.sha1(b'{"a": 1, "b": "x", "meta_targets": "sub-task"}').hexdigest()[:10]
+    assert settings_digest({"a": 1, "b": "x", "meta_targets": "sub-task", "meta_updates": 1}) == moved
