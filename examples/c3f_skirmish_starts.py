@@ -18,11 +18,11 @@ prints and writes ``<outdir>/starts.md``, a row per network:
   meta-training setting and of the held-out one.
 
 A network whose run has not finished is left out, with a line saying so. Once C3F's
-meta-training runs have finished, two more things are there:
+meta-training runs have finished, more is there:
 
 * a column per meta-training setting with each network's TD loss on 64 battles of C3F's run on
   that setting (drawn from its replay with a fixed generator; the loss each run trains on, its
-  target the network itself, as in the meta-update);
+  target the network itself, as in the meta-update of ``--meta-targets self``);
 * the same TD losses with each setting's own C3F run, frozen, as the target network (what the
   meta-update of ``--meta-targets sub-task`` lowers);
 * with ``--outer-rates 0.1,1`` (a flag of this script), a row per outer rate ``beta_u``: the
@@ -50,6 +50,7 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import c3f_skirmish as recipe  # noqa: E402  (the sibling recipe whose runs this reads)
 
+from c3f._checks import positive_int  # noqa: E402
 from c3f.checkpoint import read_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.meta import MetaRates, distance_by_group, parameter_group_map  # noqa: E402
@@ -144,7 +145,7 @@ def starts(
         ]
         ratio = cfg.beta_payoff / cfg.beta_utility if cfg.beta_utility else 0.0
         targets = cfg.meta_targets if outer_targets is None else outer_targets
-        steps = cfg.meta_updates if outer_steps is None else outer_steps
+        steps = cfg.meta_updates if outer_steps is None else positive_int("outer_steps", outer_steps)
         learner.meta_updates = steps  # this script's own learner: its meta-updates ask, train nothing
         suffix = "" if targets == cfg.meta_targets else f", {targets} targets"
         suffix += "" if steps == cfg.meta_updates else f", {steps} steps"

@@ -305,3 +305,4 @@ def test_the_meta_update_flags_reach_the_learner_and_name_their_own_runs():
     default = recipe.make_learner(base, 1, 0, "dcg")
     assert (default.meta_targets, default.meta_updates) == ("self", 1)
     assert recipe.run_dir(other) != recipe.run_dir(base)
+    assert recipe.run_dir(base).name == "4412ad3a2d"  # the default runs' folder before these flags

@@ -210,7 +210,7 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
     before = hashlib.sha1(
         json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
     ).hexdigest()[:10]
-    assert recipe.run_dir(base).name == before
+    assert recipe.run_dir(base).name == before == "90f1eaac91"  # the name before those settings
     for flag, value in (("--meta-updates", "50"), ("--meta-targets", "sub-task")):
         other = recipe.parse_config([flag, value])
         assert recipe.run_dir(other) != recipe.run_dir(base)

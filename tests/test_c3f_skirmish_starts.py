@@ -95,10 +95,14 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
     )
     assert rows["theta_0"][-1] == f"{untrained['win']:.2f} / {untrained['ally_hp_loss']:.2f}"
     assert (tmp_path / "starts.md").read_text().strip() == text.strip()
-    # other targets and steps for the --outer-rates rows: named so, another network
-    starts.main(["--outer-rates", "0.5", "--outer-targets", "sub-task", "--outer-steps", "2", *args])
-    other = _rows(capsys.readouterr().out)["C3F meta policy, beta_u 0.5, sub-task targets, 2 steps"]
-    assert other[1] != rows["C3F meta policy, beta_u 0.5"][1]
+    # other targets, or other steps, for the --outer-rates rows: named so, another network each
+    for flags, name in (
+        (["--outer-targets", "sub-task"], "C3F meta policy, beta_u 0.5, sub-task targets"),
+        (["--outer-steps", "2"], "C3F meta policy, beta_u 0.5, 2 steps"),
+    ):
+        starts.main(["--outer-rates", "0.5", *flags, *args])
+        other = _rows(capsys.readouterr().out)[name]
+        assert other[1] != rows["C3F meta policy, beta_u 0.5"][1]
 
 
 def test_no_run_is_a_line_saying_so(tmp_path, capsys):

@@ -249,10 +249,12 @@ class MetaLearner:
     ``algorithm.build`` on the first meta-training task's env. What each loss bootstraps from is
     ``meta_targets``: ``"self"`` (default), the parameters it is evaluated at, without gradient (the
     TD target moves with every step, a semi-gradient); ``"sub-task"``, sub-task ``i``'s trained
-    network ``theta_i``, frozen (``MetaTask.target_params``): each sub-task's loss is then a
-    regression onto the values its own run learned. On the skirmish battles steps of the first
-    kind diverge at rates where those of the second lower both kinds of TD loss on every
-    meta-training replay (``docs/skirmish/fig6_2s3z_m1000/``).
+    network ``theta_i``, frozen (``MetaTask.target_params``): each sub-task's loss then regresses
+    onto values its own run learned (with double Q, as DCG trains, the next greedy action is
+    still chosen by the parameters evaluated; only its value comes from ``theta_i``, and no
+    gradient reaches either). On the skirmish battles steps of the first kind diverge at rates
+    where those of the second lower both kinds of TD loss on the meta-training replays
+    (``docs/skirmish/fig6_2s3z_m1000/``).
 
     **multitask (ablation).** Joint training, no meta-update: one network is trained on all
     meta-training sub-tasks at once (:class:`~c3f.meta.SubTaskTrainer` given the task list:
@@ -574,13 +576,15 @@ class MetaLearner:
         ``mode`` (default: the learner's) with ``rates`` and MAML losses bootstrapped from
         ``targets`` (``"self"`` or ``"sub-task"``; defaults: the learner's ``rates`` and
         ``meta_targets``). How far the steps moved ``theta_m`` from the mean (L2, per parameter
-        group and ``all``) is shown on the progress line and, for the learner's own settings,
-        logged under ``meta_update/moved_from_mean/<group>`` (other settings are a question asked
-        of the runs, e.g. which rates to choose, not part of the run's record)."""
+        group and ``all``) is shown on the progress line and, when ``mode``, ``rates`` and
+        ``targets`` are all left to the learner (None, or the learner's mode), logged under
+        ``meta_update/moved_from_mean/<group>``: other settings, even equal ones passed
+        explicitly, are a question asked of the runs (e.g. which rates to choose, or an ablation's
+        mode), not part of the run's record."""
         mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
-        own_settings = rates is None and targets is None
+        own_settings = mode is self.mode and rates is None and targets is None
         rates = self.rates if rates is None else rates
         if not isinstance(rates, MetaRates):
             raise ValueError(f"rates is a {type(rates).__name__}; expected a MetaRates or None")

@@ -143,10 +143,12 @@ def test_other_rates_give_their_meta_policy_and_leave_the_runs_log_alone(tmp_pat
     logged = sorted((tmp_path / "logs").rglob("moved_from_mean/*.csv"))
     before = [p.read_text() for p in logged]
     assert _equal(learner.meta_update(results, rates=MetaRates(alpha=0.1, beta=0.5)), own)
+    learner.meta_update(results, targets="sub-task")
+    learner.meta_update(results, mode="fomaml")  # an ablation's mode on the same learner
     averaged = learner.meta_update(results, rates=MetaRates(alpha=0.1, beta=0.0))
     for key in averaged.keys(True, True):
         assert torch.equal(averaged[key], torch.stack([r.params[key] for r in results]).mean(0))
-    assert [p.read_text() for p in logged] == before  # only the learner's own rates are logged
+    assert [p.read_text() for p in logged] == before  # only the learner's own settings are logged
     with pytest.raises(ValueError, match="rates is a float; expected a MetaRates or None"):
         learner.meta_update(results, rates=0.5)
 
