@@ -9,7 +9,8 @@ sub-task (:class:`SubTaskTrainer`, with resumable checkpoints) of an algorithm o
 meta-testing (and the sequential-transfer baseline) over a task sequence. :mod:`c3f.meta.population`'s
 :class:`PopulationTrainer` trains S seeds of one run as one batched run, and
 :mod:`c3f.meta.population_learner`'s :class:`PopulationMetaLearner` runs the meta-learner's phases
-(and so every protocol) for S seeds that way.
+(and so every protocol) for S seeds that way. :mod:`c3f.meta.starts` reads a finished run's
+networks back (the ones fine-tuning starts from), for the recipes' ``*_starts.py`` scripts.
 """
 
 from c3f.meta.learner import FineTuneResult, MetaLearner, MetaResult, TransferResult
