@@ -113,24 +113,9 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_scores(tmp_path,
     assert (tmp_path / "starts.md").read_text().strip() == text.strip()
 
 
-def test_no_run_is_a_line_saying_so(tmp_path, capsys):
-    load_recipe("c3f_navigation_starts").main([*TINY, "--outdir", str(tmp_path)])
-    assert (
-        "Not there yet (run not finished or not started): every network (no run in" in capsys.readouterr().out
-    )
-    assert not (tmp_path / "runs").exists()  # nothing made on the way
-
-
-@pytest.mark.parametrize(
-    "flags, message",
-    [
-        (["--outer-rates", "x"], "--outer-rates x: 'x' is not a float >= 0; expected e.g. 0.1,1"),
-        (["--outer-steps", "-2"], "--outer-steps -2; expected an int >= 1"),
-        (["--eval-episodes", "0"], "--eval-episodes"),  # the recipe's own flags are the recipe's checks
-    ],
-)
-def test_bad_flags_are_refused_naming_the_flag(flags, message, tmp_path, capsys):
+def test_a_bad_recipe_flag_is_the_recipes_refusal_and_writes_nothing(tmp_path, capsys):
+    # (no run, and this script's own flags, are c3f.meta.starts' and tested with the skirmish script)
     with pytest.raises(SystemExit):
-        load_recipe("c3f_navigation_starts").main([*TINY, *flags, "--outdir", str(tmp_path)])
-    assert message in capsys.readouterr().err
-    assert not list(tmp_path.iterdir())  # refused before anything is written
+        load_recipe("c3f_navigation_starts").main([*TINY, "--eval-episodes", "0", "--outdir", str(tmp_path)])
+    assert "--eval-episodes" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
