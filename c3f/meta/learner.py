@@ -303,7 +303,8 @@ class MetaLearner:
             fine-tuning runs in ``meta_test_evals.pt`` / ``transfer_test_evals.pt``, with the
             parameters evaluated), so use a fresh ``workdir`` per
             configuration (a finished checkpoint is loaded, not retrained). CSV logs go to
-            ``logs/<phase>/`` (torchrl ``CSVLogger``).
+            ``logs/<phase>/scalars/<name>.csv`` (torchrl ``CSVLogger``'s layout), one file per
+            series, which a rerun replaces rather than appends to.
         checkpoint_every: episodes between checkpoints of each sub-task run.
         workers: worker processes for the independent meta-training runs (default 1: in this
             process, one after another). The results are the same either way: every run is seeded
@@ -397,7 +398,6 @@ class MetaLearner:
         self.progress, self.wandb = progress, wandb
         self.workdir = None if workdir is None else Path(workdir)
         self._check_sizes()
-        self._loggers: dict[str, Any] = {}
         self._wandb_logger: Any = None
 
     # -- helpers ----------------------------------------------------------------------------------
@@ -450,12 +450,17 @@ class MetaLearner:
                 self._wandb_logger.log_scalar(f"{phase}/{name}", float(value), step=int(step))
         if self.workdir is None:
             return
-        if phase not in self._loggers:
-            from torchrl.record.loggers.csv import CSVLogger
-
-            self._loggers[phase] = CSVLogger(phase, log_dir=str(self.workdir / "logs"))
-        for step, value in zip(steps, values, strict=True):
-            self._loggers[phase].log_scalar(name, float(value), step=int(step))
+        # Every call logs a whole series (a run's episodes, a fine-tuning's evaluations, a
+        # meta-update's distances), and a rerun or resume logs it again: the series replaces its
+        # file (written whole, then renamed), so the logs hold one copy. The layout and lines are
+        # those of torchrl's CSVLogger: logs/<phase>/scalars/<name>.csv, "step,value".
+        path = self.workdir / "logs" / phase / "scalars" / f"{name}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(
+            "".join(f"{int(step)},{float(value)}\n" for step, value in zip(steps, values, strict=True))
+        )
+        os.replace(tmp, path)
 
     def _log_run(self, phase: str, prefix: str, result: RunResult) -> None:
         """Per episode: return, epsilon and the learning metrics (loss, TD error, Q-value, gradient

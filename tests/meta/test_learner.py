@@ -2,7 +2,9 @@
 
 import math
 import re
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -151,6 +153,27 @@ def test_other_rates_give_their_meta_policy_and_leave_the_runs_log_alone(tmp_pat
     assert [p.read_text() for p in logged] == before  # only the learner's own settings are logged
     with pytest.raises(ValueError, match="rates is a float; expected a MetaRates or None"):
         learner.meta_update(results, rates=0.5)
+
+
+def test_a_rerun_leaves_one_copy_of_every_logged_series(tmp_path):
+    # The learner logs a whole series at a time and a rerun (or a resume, or a script reading
+    # the run back) loads the finished phases and logs them again: the files must not grow.
+    learner = _learner(_matrix2(), mode="maml", workdir=tmp_path)
+    result = learner.run()
+    logs = tmp_path / "logs"
+    first = {p.relative_to(logs): p.read_text() for p in logs.rglob("*.csv")}
+    returns = first[Path("meta_train/scalars/task1/return.csv")].splitlines()
+    runs = learner.meta_train()  # loaded, not retrained
+    assert returns == [f"{step},{float(r)}" for step, r in enumerate(runs[1].episode_returns)]
+    evals = first[Path("meta_test/scalars/eval_return.csv")].splitlines()
+    test = result.meta_test
+    assert evals == [
+        f"{at},{float(np.mean(r))}" for at, r in zip(test.eval_at, test.eval_returns_all, strict=True)
+    ]
+    _learner(_matrix2(), mode="maml", workdir=tmp_path).run()  # a rerun in another process's place
+    assert {p.relative_to(logs): p.read_text() for p in logs.rglob("*.csv")} == first
+    assert {"meta_train", "meta_update", "meta_test"} <= {p.parts[0] for p in first}
+    assert not list(logs.rglob("*.tmp"))
 
 
 @pytest.mark.parametrize("mode", ["maml", "fomaml"])
