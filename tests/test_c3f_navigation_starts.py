@@ -113,9 +113,19 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_scores(tmp_path,
     assert (tmp_path / "starts.md").read_text().strip() == text.strip()
 
 
-def test_a_bad_recipe_flag_is_the_recipes_refusal_and_writes_nothing(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--eval-episodes", "0"], "--eval-episodes"),  # the recipe's own check
+        (
+            ["--population", "2"],
+            "--population 2: this script reads one run per seed; expected --population 1",
+        ),
+    ],
+)
+def test_bad_flags_are_refused_naming_the_flag_and_write_nothing(flags, message, tmp_path, capsys):
     # (no run, and this script's own flags, are c3f.meta.starts' and tested with the skirmish script)
     with pytest.raises(SystemExit):
-        load_recipe("c3f_navigation_starts").main([*TINY, "--eval-episodes", "0", "--outdir", str(tmp_path)])
-    assert "--eval-episodes" in capsys.readouterr().err
+        load_recipe("c3f_navigation_starts").main([*TINY, *flags, "--outdir", str(tmp_path)])
+    assert message in capsys.readouterr().err
     assert not list(tmp_path.iterdir())

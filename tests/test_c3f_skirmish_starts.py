@@ -17,7 +17,9 @@ TINY = [
     *("--seeds", "0", "--meta-train-episodes", "4", "--meta-test-episodes", "4", "--eval-every", "2"),
     *("--episode-limit", "15", "--eval-battles", "3", "--hidden-size", "8", "--batch-episodes", "2"),
     *("--meta-batch-episodes", "2", "--episodes-per-poll", "2", "--updates-per-episode", "1"),
-    *("--beta-utility", "0.05", "--beta-payoff", "0.04", "--no-anchor"),  # rates that move theta_m
+    # rates that move theta_m, beta_p in a ratio other than DCG's default 0.8 (which a dropped
+    # payoff rate would fall back to)
+    *("--beta-utility", "0.05", "--beta-payoff", "0.01", "--no-anchor"),
 ]
 
 
@@ -39,7 +41,7 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
         capture_output=True, text=True, timeout=300, cwd=ROOT,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
-    starts.main(["--outer-rates", "0,0.5", *args])
+    starts.main(["--outer-rates", "0,0.05,0.5", *args])
     text = capsys.readouterr().out
     assert "Not there yet (run not finished or not started): DCG-transfer after 3s2z_vs_3s2z, " in text
     rows = _rows(text)
@@ -50,6 +52,7 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
         "their mean",
         "C3F meta policy",
         "C3F meta policy, beta_u 0",
+        "C3F meta policy, beta_u 0.05",
         "C3F meta policy, beta_u 0.5",
         "DCG-transfer init",  # built from the seed: it needs no run
     ]
@@ -57,6 +60,8 @@ def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path
     assert rows["C3F meta policy, beta_u 0"][0] == rows["their mean"][0]
     assert rows["C3F meta policy, beta_u 0"][2:] == rows["their mean"][2:]
     assert float(rows["C3F meta policy, beta_u 0"][1]) == 0.0
+    # the run's own beta_u: its outer-rate row is the run's meta policy (beta_p scaled with it)
+    assert rows["C3F meta policy, beta_u 0.05"] == rows["C3F meta policy"]
     assert float(rows["C3F meta policy, beta_u 0.5"][1]) > float(rows["C3F meta policy"][1])
     header = next(line for line in text.splitlines() if line.startswith("| network"))
     assert "| TD loss 3s2z_vs_3s2z | TD loss 1s4z_vs_1s4z |" in header

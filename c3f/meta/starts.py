@@ -226,6 +226,10 @@ def starts_main(
     if known.outer_steps is not None and known.outer_steps < 1:
         own.error(f"--outer-steps {known.outer_steps}; expected an int >= 1")
     cfg = recipe.parse_config(rest)
+    if getattr(cfg, "population", 1) != 1:  # a population's runs live under population<seeds>/
+        own.error(
+            f"--population {cfg.population}: this script reads one run per seed; expected --population 1"
+        )
     torch.set_num_threads(cfg.threads)
     lines = [caption(cfg), ""]
     for sequence in recipe.sequence_list(cfg):
