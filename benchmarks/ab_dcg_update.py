@@ -43,22 +43,35 @@ def baseline_payoff_forward(revision: str):
 
 
 def episodes(batch: int, steps: int, agents: int, obs: int, actions: int) -> TensorDict:
-    def group() -> TensorDict:
+    """Random whole episodes as a collector writes them: each step's ``("next", observation)`` is
+    the following step's observation and only step 0 starts an episode, so the loss takes its
+    one-pass path over the ``T + 1`` observations (``EpisodeTDLoss._extended_sequence``), as it
+    does on collected episodes. (Independent next observations would take the two-pass path.)"""
+    observations = torch.randn(batch, steps + 1, agents, obs)
+
+    def group(observation: torch.Tensor) -> TensorDict:
         return TensorDict(
             {
-                "observation": torch.randn(batch, steps, agents, obs),
+                "observation": observation,
                 "action_mask": torch.ones(batch, steps, agents, actions, dtype=torch.bool),
             },
             [batch, steps, agents],
         )
 
     flags = {k: torch.zeros(batch, steps, 1, dtype=torch.bool) for k in ("done", "terminated")}
+    is_init = torch.zeros(batch, steps, 1, dtype=torch.bool)
+    is_init[:, 0] = True
     td = TensorDict(
         {
-            "agents": group(),
-            "is_init": torch.zeros(batch, steps, 1, dtype=torch.bool),
+            "agents": group(observations[:, :-1].clone()),
+            "is_init": is_init,
             "next": TensorDict(
-                {"agents": group(), "reward": torch.randn(batch, steps, 1), **flags}, [batch, steps]
+                {
+                    "agents": group(observations[:, 1:].clone()),
+                    "reward": torch.randn(batch, steps, 1),
+                    **flags,
+                },
+                [batch, steps],
             ),
         },
         [batch, steps],
@@ -92,6 +105,12 @@ def main() -> None:
     loss = DCGLoss(net)
     optimizer = torch.optim.Adam(loss.parameters(), 5e-4)
     td = episodes(args.batch, args.steps, args.agents, args.obs, args.actions)
+    network_input = td.select(*loss._network_in_keys, strict=False)
+    next_input = td.get("next").select(*loss._network_in_keys, strict=False)
+    if loss._extended_sequence(td, network_input, next_input) is None:
+        raise SystemExit(
+            "the benchmark's episodes take the loss's two-pass path; expected collected episodes"
+        )
 
     def update() -> None:
         out = loss(td.clone())
