@@ -10,7 +10,10 @@ the wall time of every episode (collection + learning, the ``time_s`` the recipe
   step on 32 whole episodes per episode once 32 are stored);
 * "chosen": the settings of ``c3f.meta.presets`` that the learning study chose, the same for every
   algorithm (10 episodes per poll from one batched env, 4 gradient steps on 16 episodes per episode
-  once 16 are stored, Adam).
+  once 16 are stored, Adam);
+* "compiled" (DCG only): "chosen" with the TD target's max-plus compiled (``compile_max_plus``).
+  Its compilation (about 12 s, once per process and batch shape) happens in an untimed warm-up run
+  first, and its time is printed.
 
 In the same run, as the baseline, the same TorchRL ``Collector`` set-up collects episodes with a
 uniformly random policy: the cost of the env and the collector alone, the floor under any learner's
@@ -83,7 +86,8 @@ def settings(name: str, algorithm: str, task) -> tuple[Algorithm, TrainerConfig]
         return make_algorithm(algorithm, hidden_size=64, eps_anneal_steps=10_000), TrainerConfig(
             batch_episodes=32
         )
-    chosen = make_algorithm(algorithm, **{**navigation_q_learning_settings(), "hidden_size": 64})
+    compiled = {"compile_max_plus": True} if name == "compiled" else {}
+    chosen = make_algorithm(algorithm, **{**navigation_q_learning_settings(), "hidden_size": 64, **compiled})
     return chosen, navigation_trainer_config(task.config)
 
 
@@ -111,7 +115,11 @@ def main() -> None:
         default=48,
         help="episodes per run (>= 33 with the reference settings, >= 20 with the chosen ones alone)",
     )
-    parser.add_argument("--settings", default="reference,chosen", help="comma-separated: reference, chosen")
+    parser.add_argument(
+        "--settings",
+        default="reference,chosen",
+        help="comma-separated: reference, chosen, compiled (DCG only)",
+    )
     parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
     parser.add_argument(
         "--algorithms", default="dcg,qmix", help=f"comma-separated, from {', '.join(ALGORITHMS)}"
@@ -130,8 +138,12 @@ def main() -> None:
     if not thread_counts or min(thread_counts) < 1:
         parser.error(f"--threads {args.threads!r}; expected comma-separated ints >= 1, e.g. 1,2")
     chosen = [s for s in args.settings.split(",") if s]
-    if not chosen or any(s not in ("reference", "chosen") for s in chosen):
-        parser.error(f"--settings {args.settings!r}; expected comma-separated names from reference, chosen")
+    if not chosen or any(s not in ("reference", "chosen", "compiled") for s in chosen):
+        parser.error(
+            f"--settings {args.settings!r}; expected comma-separated names from reference, chosen, compiled"
+        )
+    if "compiled" in chosen and algorithms != ["dcg"]:
+        parser.error(f"--settings compiled with --algorithms {args.algorithms!r}; expected --algorithms dcg")
     # updates start once a batch is stored: episode 32 for the reference's settings, 16 for the chosen
     # ones (whose polls of 10 episodes need two polls to get there)
     minimum = WARM_UP + 2 if "reference" in chosen else 20
@@ -145,6 +157,12 @@ def main() -> None:
         random_s = [random_policy_episode_s(task, 20) for task in tasks]
         rows.append((threads, "random policy, collection (baseline)", float(np.mean(random_s))))
         for name in chosen:
+            if name == "compiled":  # compile once, off the clock (the runs' batches share one shape)
+                tic = time.perf_counter()
+                episode_s(settings(name, "dcg", tasks[0]), tasks[0], 20, seed=len(tasks))
+                print(
+                    f"compiled max-plus: warm-up run of 20 episodes (with the compilation) {time.perf_counter() - tic:.1f} s"
+                )
             acts = {}
             for algorithm in algorithms:
                 runs = [

@@ -135,7 +135,7 @@ def require_multiples(parser: argparse.ArgumentParser, cfg: Any, of: str, *names
 
 #: Settings the recipes gained after runs had been made, with the value those runs had: they
 #: enter a run folder's name (:func:`settings_digest`) only when set to another value.
-LATER_SETTINGS: dict[str, Any] = {"meta_updates": 1, "meta_targets": "self"}
+LATER_SETTINGS: dict[str, Any] = {"meta_updates": 1, "meta_targets": "self", "compile_max_plus": False}
 
 
 def settings_digest(settings: Mapping[str, Any]) -> str:

@@ -167,6 +167,9 @@ class Config:
     # what the meta-update's TD losses bootstrap from: "self" (the parameters they are evaluated
     # at) or "sub-task" (each meta-training run's own trained network, frozen; see MetaLearner)
     meta_targets: str = "self"
+    # DCG's TD target: its max-plus through torch.compile, 12-15 % less time per update on a 2-core
+    # CPU after ~12 s of compilation per batch shape (docs/throughput.md); not bit-for-bit eager
+    compile_max_plus: bool = False
     bootstrap_resamples: int = 10_000
     checkpoint_every: int = 10  # episodes between the checkpoints of every training run
     outdir: str = "runs/c3f_navigation"
@@ -310,6 +313,7 @@ def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Al
             **navigation_q_learning_settings(),
             "hidden_size": width,
             "eps_anneal_steps": cfg.eps_anneal_steps,
+            **({"compile_max_plus": True} if name == "dcg" and cfg.compile_max_plus else {}),
         },
     )
     if fine_tune:

@@ -166,6 +166,9 @@ class Config:
     # --beta-utility 0.1 --beta-payoff 0.08 --meta-updates 50 lowers the TD loss on both
     # meta-training replays (docs/skirmish/fig6_2s3z_m1000/)
     meta_targets: str = "self"
+    # DCG's TD target: its max-plus through torch.compile, 12-15 % less time per update on a 2-core
+    # CPU after ~12 s of compilation per batch shape (docs/throughput.md); not bit-for-bit eager
+    compile_max_plus: bool = False
     anchor: bool = True  # run the TorchRL anchor on every held-out setting
     anchor_frames: int = 1600  # the anchor's training frames (multiples of its 800-frame poll)
     anchor_eval_every_frames: int = 800
@@ -367,6 +370,7 @@ def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Al
         **skirmish_q_learning_settings(),
         "hidden_size": cfg.hidden_size,
         "eps_anneal_steps": cfg.eps_anneal_steps,
+        **({"compile_max_plus": True} if name == "dcg" and cfg.compile_max_plus else {}),
     }
     algorithm = make_algorithm(name, **settings)
     if fine_tune:

@@ -306,3 +306,9 @@ def test_the_meta_update_flags_reach_the_learner_and_name_their_own_runs():
     assert (default.meta_targets, default.meta_updates) == ("self", 1)
     assert recipe.run_dir(other) != recipe.run_dir(base)
     assert recipe.run_dir(base).name == "4412ad3a2d"  # the default runs' folder before these flags
+    compiled = recipe.parse_config(["--compile-max-plus"])
+    assert recipe.run_dir(compiled) != recipe.run_dir(base)
+    learner = recipe.make_learner(compiled, 1, 0, "dcg")
+    assert learner.algorithm.config.compile_max_plus and learner.fine_tune_algorithm.config.compile_max_plus
+    assert not recipe.make_learner(base, 1, 0, "dcg").algorithm.config.compile_max_plus
+    assert not hasattr(recipe.make_learner(compiled, 1, 0, "qmix").algorithm.config, "compile_max_plus")

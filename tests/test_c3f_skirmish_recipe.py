@@ -206,7 +206,7 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
     and the learner gets the values."""
     base = recipe.parse_config([])
     settings = dataclasses.asdict(base)
-    skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets"}
+    skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets", "compile_max_plus"}
     before = hashlib.sha1(
         json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
     ).hexdigest()[:10]
@@ -216,6 +216,14 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
         assert recipe.run_dir(other) != recipe.run_dir(base)
         learner = recipe.make_learner(other, recipe.EASIEST, 0, "dcg")
         assert str(getattr(learner, flag[2:].replace("-", "_"))) == value
+    compiled = recipe.parse_config(["--compile-max-plus"])
+    assert recipe.run_dir(compiled) != recipe.run_dir(base)
+    for fine_tune in (False, True):  # DCG's runs and its fine-tuning; the other algorithms have no max-plus
+        assert recipe.make_method_algorithm(compiled, "dcg", fine_tune).config.compile_max_plus
+        assert not recipe.make_method_algorithm(base, "dcg", fine_tune).config.compile_max_plus
+        assert not hasattr(
+            recipe.make_method_algorithm(compiled, "qmix", fine_tune).config, "compile_max_plus"
+        )
 
 
 def test_runs_checkpoint_at_every_evaluation_unless_told_otherwise():

@@ -113,9 +113,9 @@ def test_validate_refusals_fall_back_too_and_say_why(tmp_path):
 
 
 # -- the trainer -----------------------------------------------------------------------------------
-def _trainer(path, episodes, seed=5, hidden=8, **changes):
+def _trainer(path, episodes, seed=5, hidden=8, algorithm_changes=None, **changes):
     task = make_task("navigation", "I").replace_config(max_steps=6)
-    algorithm = DCG(DCGConfig(hidden_size=hidden, eps_anneal_steps=50))
+    algorithm = DCG(DCGConfig(hidden_size=hidden, eps_anneal_steps=50, **(algorithm_changes or {})))
     config = TrainerConfig(**{**TINY_TRAINER, **changes})
     return SubTaskTrainer(
         task, algorithm, config, episodes=episodes, seed=seed, checkpoint_path=path, checkpoint_every=2
@@ -183,3 +183,14 @@ def test_the_fingerprint_ignores_the_episode_count_and_is_the_same_in_another_pr
     code = "from tests.test_checkpoint import _trainer; print(_trainer(None, 2).fingerprint)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=".")
     assert out.stdout.strip() == _trainer(None, 2).fingerprint
+
+
+def test_a_config_field_added_later_keeps_the_earlier_runs_fingerprint_until_set_otherwise(tmp_path):
+    """``DCGConfig.compile_max_plus`` came after runs had been made with the eager max-plus: at
+    False a run's fingerprint is the one the previous revision computed (hard-coded from 76cf5c8,
+    before the field), so those checkpoints resume; set, it is another run."""
+    assert _trainer(None, 2).fingerprint == "86ea4444acdb6f28"
+    path = tmp_path / "run.pt"
+    _trainer(path, 2).run()
+    with pytest.raises(CheckpointError, match="belongs to another run"):
+        _trainer(path, 4, algorithm_changes={"compile_max_plus": True}).run()

@@ -55,8 +55,32 @@ class AlgorithmConfig:
 
     gamma: float = 0.99
 
+    #: Fields a config class gained after runs had been made, with the value those runs had: a
+    #: run's fingerprint (:meth:`fingerprint_repr`) leaves them out while they hold that value, so
+    #: the checkpoints written before the field existed still resume.
+    later_fields: ClassVar[Mapping[str, Any]] = {}
+
     def __post_init__(self) -> None:
         check("gamma", self.gamma, is_real(self.gamma) and 0 <= self.gamma <= 1, "a float in [0, 1]")
+
+    def fingerprint_repr(self) -> str:
+        """The dataclass ``repr`` without the :attr:`later_fields` that hold their earlier value
+        (what :func:`~c3f.meta.training.run_fingerprint` hashes).
+
+        Examples:
+            >>> from c3f.algorithms import DCGConfig
+            >>> "compile_max_plus" in DCGConfig().fingerprint_repr()
+            False
+            >>> "compile_max_plus=True" in DCGConfig(compile_max_plus=True).fingerprint_repr()
+            True
+        """
+        shown = [
+            f"{f.name}={getattr(self, f.name)!r}"
+            for f in fields(self)
+            if f.repr
+            and not (f.name in self.later_fields and getattr(self, f.name) == self.later_fields[f.name])
+        ]
+        return f"{type(self).__qualname__}({', '.join(shown)})"
 
 
 @dataclass(frozen=True)

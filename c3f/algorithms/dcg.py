@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from torchrl.envs import EnvBase
 
@@ -34,6 +35,11 @@ class DCGConfig(QLearningConfig):
         graph: coordination graph topology over the team: one of ``"full"``, ``"cycle"``, ``"line"``,
             ``"star"``, ``"empty"``.
         max_plus_iterations: message-passing iterations of max-plus.
+        compile_max_plus: compile the max-plus of the loss's TD target (``DCGLoss(compile=True)``):
+            on a 2-core CPU a DCG update took 12-15 % less time, after about 12 s of compilation
+            per batch shape (``docs/throughput.md``). The acting max-plus stays eager. Its actions
+            agree with the eager ones up to float rounding (a near-tie may break the other way), so
+            a run is not bit-for-bit the eager run.
 
     Raises:
         ValueError: naming the offending field and its value.
@@ -52,6 +58,9 @@ class DCGConfig(QLearningConfig):
     use_adjacency: bool = False
     graph: str = "full"
     max_plus_iterations: int = 8
+    compile_max_plus: bool = False
+
+    later_fields: ClassVar[Mapping[str, Any]] = {"compile_max_plus": False}
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -61,7 +70,7 @@ class DCGConfig(QLearningConfig):
             self.rank is None or (is_int(self.rank) and self.rank >= 1),
             "None or an int >= 1",
         )
-        check_fields(self, "bool", "use_adjacency", "state_value")
+        check_fields(self, "bool", "use_adjacency", "state_value", "compile_max_plus")
         check_fields(self, "positive_int", "max_plus_iterations")
         check("graph", self.graph, self.graph in GRAPHS, f"one of {GRAPHS}")
 
@@ -112,7 +121,12 @@ class DCG(QLearningAlgorithm):
             iterations=cfg.max_plus_iterations,
             **actor_kwargs,
         )
-        loss = DCGLoss(network, use_edge_mask=cfg.use_adjacency, iterations=cfg.max_plus_iterations)
+        loss = DCGLoss(
+            network,
+            use_edge_mask=cfg.use_adjacency,
+            iterations=cfg.max_plus_iterations,
+            compile=cfg.compile_max_plus,
+        )
         return loss, actor
 
     def default_group_rates(self, beta: float) -> dict[str, float]:

@@ -44,6 +44,7 @@ def _config(**changes):
         ("n_steps", 0),
         ("td_lambda", 1.5),
         ("state_value", 1),
+        ("compile_max_plus", 1),
     ],
 )
 def test_bad_option_raises_naming_it(field, value):

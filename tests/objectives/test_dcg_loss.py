@@ -257,3 +257,36 @@ def test_climbing_game_dcg_finds_the_optimum_and_vdn_the_known_suboptimum():
     assert value == pytest.approx(11.0, abs=0.5)
     vdn_action, _ = _learn_climbing_game(CoordinationGraph.empty(2))
     assert vdn_action == (2, 2)
+
+
+def test_dcg_builds_its_loss_with_the_compiled_max_plus_only_when_told():
+    from c3f.algorithms import DCG, DCGConfig
+    from c3f.envs import make_task
+
+    env = make_task("matrix", "climbing").make_env()
+    assert (
+        DCG(DCGConfig(hidden_size=8, compile_max_plus=True)).build(env).loss.max_plus_kwargs["compile"]
+        is True
+    )
+    assert DCG(DCGConfig(hidden_size=8)).build(env).loss.max_plus_kwargs["compile"] is False
+
+
+@pytest.mark.slow
+def test_the_compiled_bootstrap_gives_the_eager_loss_and_gradients():
+    """``DCGLoss(compile=True)`` (seconds to compile): the same loss and gradients as the eager
+    loss on the same network, target parameters and batch (random values: no near-ties)."""
+    torch.manual_seed(0)
+    net = _net(state_size=S)
+    eager, compiled = _loss(net), _loss(net, compile=True)
+    compiled.target_value_network_params.update_(eager.target_value_network_params)
+    td = _batch(b=6, t=9)
+    outs = {}
+    for name, loss in (("eager", eager), ("compiled", compiled)):
+        out = loss(td.clone())
+        grads = torch.autograd.grad(out["loss"], list(loss.value_network_params.values(True, True)))
+        outs[name] = (out["target_value"], out["loss"].detach(), grads)
+    (t_e, l_e, g_e), (t_c, l_c, g_c) = outs["eager"], outs["compiled"]
+    torch.testing.assert_close(t_c, t_e, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(l_c, l_e, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g_c, g_e, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
