@@ -151,18 +151,18 @@ def main() -> None:
         parser.error(f"--episodes {args.episodes}; expected >= {minimum} for --settings {args.settings}")
     tasks = task_sequence("navigation", 1).train_tasks
     rows, ratios = [], []
+    if "compiled" in chosen:  # compile once, off the clock (every run's batches have one shape)
+        tic = time.perf_counter()
+        episode_s(settings("compiled", "dcg", tasks[0]), tasks[0], 20, seed=len(tasks))
+        print(
+            f"compiled max-plus: warm-up run of 20 episodes, compilation included: {time.perf_counter() - tic:.1f} s"
+        )
     for threads in thread_counts:
         torch.set_num_threads(threads)
         print(machine_description())
         random_s = [random_policy_episode_s(task, 20) for task in tasks]
         rows.append((threads, "random policy, collection (baseline)", float(np.mean(random_s))))
         for name in chosen:
-            if name == "compiled":  # compile once, off the clock (the runs' batches share one shape)
-                tic = time.perf_counter()
-                episode_s(settings(name, "dcg", tasks[0]), tasks[0], 20, seed=len(tasks))
-                print(
-                    f"compiled max-plus: warm-up run of 20 episodes (with the compilation) {time.perf_counter() - tic:.1f} s"
-                )
             acts = {}
             for algorithm in algorithms:
                 runs = [

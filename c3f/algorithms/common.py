@@ -57,7 +57,8 @@ class AlgorithmConfig:
 
     #: Fields a config class gained after runs had been made, with the value those runs had: a
     #: run's fingerprint (:meth:`fingerprint_repr`) leaves them out while they hold that value, so
-    #: the checkpoints written before the field existed still resume.
+    #: the checkpoints written before the field existed still resume. A subclass that adds its
+    #: own keeps its parent's: ``{**Parent.later_fields, "new_field": old_value}``.
     later_fields: ClassVar[Mapping[str, Any]] = {}
 
     def __post_init__(self) -> None:
@@ -74,11 +75,11 @@ class AlgorithmConfig:
             >>> "compile_max_plus=True" in DCGConfig(compile_max_plus=True).fingerprint_repr()
             True
         """
+        earlier = {name for name, value in self.later_fields.items() if getattr(self, name) == value}
+        if not earlier:
+            return repr(self)
         shown = [
-            f"{f.name}={getattr(self, f.name)!r}"
-            for f in fields(self)
-            if f.repr
-            and not (f.name in self.later_fields and getattr(self, f.name) == self.later_fields[f.name])
+            f"{f.name}={getattr(self, f.name)!r}" for f in fields(self) if f.repr and f.name not in earlier
         ]
         return f"{type(self).__qualname__}({', '.join(shown)})"
 

@@ -357,6 +357,13 @@ def replay_item(
     return pad(item, [0, pad_to - length]) if length < pad_to else item
 
 
+class _Verbatim(str):
+    """A string whose repr is itself (to stand for an object inside a hashed repr)."""
+
+    def __repr__(self) -> str:
+        return str(self)
+
+
 def run_fingerprint(
     tasks: Sequence[Any],
     algorithm: Algorithm,
@@ -370,10 +377,12 @@ def run_fingerprint(
     parameters."""
     # dataclass reprs (Task, the configs) are the same in every process; a bare callable's is not
     names = [repr(t) if dataclasses.is_dataclass(t) else getattr(t, "__qualname__", "") for t in tasks]
-    # the repr of this tuple, with the algorithm's config as its fingerprint_repr (so a config field
-    # added later, at the value earlier runs had, leaves their fingerprint as it was)
-    parts = (repr(names), repr(algorithm.name), algorithm.config.fingerprint_repr())
-    digest = hashlib.sha1(f"({', '.join((*parts, repr(config), repr(seed), repr(episode_limit)))})".encode())
+    # the algorithm's config as its fingerprint_repr: a config field added later, at the value
+    # earlier runs had, leaves their fingerprint as it was
+    algorithm_config = _Verbatim(algorithm.config.fingerprint_repr())
+    digest = hashlib.sha1(
+        repr((names, algorithm.name, algorithm_config, config, seed, episode_limit)).encode()
+    )
     if init_params is not None:
         init = init_params if isinstance(init_params, TensorDictBase) else TensorDict(dict(init_params))
         for key in sorted(init.keys(True, True), key=str):

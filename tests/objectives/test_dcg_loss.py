@@ -271,10 +271,30 @@ def test_dcg_builds_its_loss_with_the_compiled_max_plus_only_when_told():
     assert DCG(DCGConfig(hidden_size=8)).build(env).loss.max_plus_kwargs["compile"] is False
 
 
+def _spy_on_the_compiled_max_plus(monkeypatch) -> list:
+    """Counts the calls of the compiled max-plus (a test of it that never ran it proves nothing)."""
+    from c3f.modules import maxplus
+
+    calls, get_compiled = [], maxplus._get_compiled_solve
+
+    def spied():
+        compiled = get_compiled()
+
+        def solve(*args):
+            calls.append(1)
+            return compiled(*args)
+
+        return solve
+
+    monkeypatch.setattr(maxplus, "_get_compiled_solve", spied)
+    return calls
+
+
 @pytest.mark.slow
-def test_the_compiled_bootstrap_gives_the_eager_loss_and_gradients():
+def test_the_compiled_bootstrap_gives_the_eager_loss_and_gradients(monkeypatch):
     """``DCGLoss(compile=True)`` (seconds to compile): the same loss and gradients as the eager
     loss on the same network, target parameters and batch (random values: no near-ties)."""
+    calls = _spy_on_the_compiled_max_plus(monkeypatch)
     torch.manual_seed(0)
     net = _net(state_size=S)
     eager, compiled = _loss(net), _loss(net, compile=True)
@@ -290,3 +310,28 @@ def test_the_compiled_bootstrap_gives_the_eager_loss_and_gradients():
     torch.testing.assert_close(l_c, l_e, rtol=1e-5, atol=1e-6)
     for a, b in zip(g_c, g_e, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    assert calls == [1]  # the compiled loss's bootstrap, once; the eager loss's, never
+
+
+@pytest.mark.slow
+def test_a_training_run_with_the_compiled_max_plus_matches_the_eager_run(monkeypatch):
+    """``DCGConfig(compile_max_plus=True)`` through a whole (tiny) training run: the same returns
+    and parameters as the eager run (its bootstrap actions agree but for near-ties, which random
+    values do not produce)."""
+    from c3f.algorithms import DCG, DCGConfig
+    from c3f.envs import make_task
+    from c3f.meta import SubTaskTrainer, TrainerConfig
+
+    calls = _spy_on_the_compiled_max_plus(monkeypatch)
+    task = make_task("navigation", "I").replace_config(max_steps=6)
+    config = TrainerConfig(batch_episodes=2, buffer_episodes=8, target_update_episodes=3)
+    runs = [
+        SubTaskTrainer(
+            task, DCG(DCGConfig(hidden_size=8, compile_max_plus=c)), config, episodes=6, seed=1
+        ).run()
+        for c in (False, True)
+    ]
+    assert len(calls) == 5  # one bootstrap per update: episodes 2..6 of the compiled run
+    assert runs[0].episode_returns == runs[1].episode_returns
+    for key, value in runs[0].params.items(True, True):
+        torch.testing.assert_close(runs[1].params.get(key), value, rtol=1e-4, atol=1e-5)
