@@ -7,15 +7,16 @@ meta-testing sub-task). A method is an algorithm of ``c3f.algorithms`` trained b
 
 * ``C3F`` (DCG, meta-learning: one run per meta-training sub-task, the MAML meta-update, fine-tuning of
   the meta policy on the meta-testing sub-task) and its ablations ``C3F-FOMAML``, ``C3F-Reptile``,
-  ``DCG-multitask`` (one network on all sub-tasks, no meta-update) and ``DCG-scratch`` (the meta-testing
-  sub-task alone, from a random init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;
+  ``C3F-mean`` (the mean of the sub-task policies, no meta-update), ``DCG-multitask`` (one network on
+  all sub-tasks, no meta-update) and ``DCG-scratch`` (the meta-testing sub-task alone, from a random
+  init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;
 * the paper's baselines by sequential transfer (each meta-training sub-task in turn, each run
   initialising the next, then the same fine-tuning): ``DCG-transfer``, ``QMIX-transfer``,
   ``QTRAN-transfer``, ``UPDeT-transfer`` (its transformer's token width is ``--updet-width``),
   ``DICG-transfer`` (the Fig. 6 baseline, value-based), and ``VDN-transfer``, ``IQL-transfer``.
 
 The methods of one algorithm share its runs (one ``MetaLearner`` per sequence, algorithm and seed):
-C3F and its FOMAML / Reptile ablations meta-update the same meta-training runs. Every method
+C3F and its FOMAML / Reptile / mean ablations meta-update the same meta-training runs. Every method
 fine-tunes with the same settings and seed: epsilon restarts at ``--fine-tune-eps-start`` (0.3), not
 at 1, so the meta-test returns measure the start each protocol gives rather than a fresh round of
 exploration.
@@ -108,6 +109,7 @@ METHODS: dict[str, Method] = {
     "C3F": Method("dcg", "c3f", "maml"),
     "C3F-FOMAML": Method("dcg", "c3f", "fomaml"),
     "C3F-Reptile": Method("dcg", "c3f", "reptile"),
+    "C3F-mean": Method("dcg", "c3f", "mean"),
     "DCG-multitask": Method("dcg", "multitask"),
     "DCG-scratch": Method("dcg", "scratch"),
     "DCG-transfer": Method("dcg", "transfer"),

@@ -7,7 +7,8 @@ the meta-training tasks, so there are nine sequences ``"<group>:<held-out settin
 every seed and method (``--methods``, :data:`METHODS`):
 
 * ``C3F``: DCG meta-trained on the two meta-training settings (one run each), the MAML meta-update,
-  then the meta policy fine-tuned on the held-out setting;
+  then the meta policy fine-tuned on the held-out setting; ``C3F-mean``: the same runs, no
+  meta-update (their element-wise mean fine-tuned), which measures what the averaging alone does;
 * the baselines ``DCG``, ``QMIX``, ``DICG`` and ``RODE`` by sequential transfer: trained on the
   meta-training settings in turn, then fine-tuned on the held-out setting with the same settings
   and seed as C3F (``c3f.protocols``);
@@ -100,15 +101,19 @@ from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_conf
 from c3f.protocols import Method  # noqa: E402
 from c3f.recipes import parse_recipe_config, require, require_multiples, settings_digest  # noqa: E402
 
-#: Fig. 6's methods by label. RODE clusters its roles after 50,000 env steps of a run (its
-#: default, RODE's): before, it acts on equal action values, so short budgets leave it there.
+#: The methods by label: Fig. 6's and C3F's ablation without a meta-update. RODE clusters its
+#: roles after 50,000 env steps of a run (its default, RODE's): before, it acts on equal action
+#: values, so short budgets leave it there.
 METHODS: dict[str, Method] = {
     "C3F": Method("dcg", "c3f", "maml"),
+    "C3F-mean": Method("dcg", "c3f", "mean"),
     "DCG": Method("dcg", "transfer"),
     "QMIX": Method("qmix", "transfer"),
     "DICG": Method("dicg", "transfer"),
     "RODE": Method("rode", "transfer"),
 }
+#: ``--methods all``: Fig. 6's methods.
+FIG6 = ("C3F", "DCG", "QMIX", "DICG", "RODE")
 #: The label of the TorchRL anchor in the outputs.
 ANCHOR = "anchor"
 #: The evaluation battles are seeded EVAL_SEED, EVAL_SEED + 1, ... (disjoint from training's).
@@ -133,7 +138,7 @@ class Config:
     """Every setting of the recipe; each field is also a ``--flag`` (booleans are switches)."""
 
     sequences: str = EASIEST  # comma-separated "<group>:<held-out setting>" keys, or "all"
-    methods: str = "C3F,QMIX"  # comma-separated labels of METHODS, "all", or "none" (the anchor alone)
+    methods: str = "C3F,QMIX"  # comma-separated labels of METHODS, "all" (FIG6), or "none" (the anchor alone)
     seeds: str = "0,1"  # comma-separated run seeds
     meta_train_episodes: int = 16  # battles per meta-training setting
     meta_test_episodes: int = 16  # fine-tuning battles on the held-out setting
@@ -296,7 +301,7 @@ def sequence_list(cfg: Config) -> list[str]:
 
 def method_list(cfg: Config) -> list[str]:
     if cfg.methods == "all":
-        return list(METHODS)
+        return list(FIG6)
     if cfg.methods == "none":  # the anchor alone
         return []
     labels = list(dict.fromkeys(m.strip() for m in cfg.methods.split(",") if m.strip()))

@@ -238,7 +238,7 @@ def test_a_population_job_trains_its_seeds_together(tmp_path):
 
 
 def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path):
-    methods = "C3F,C3F-Reptile,DCG-scratch,QMIX-transfer,C3F-QMIX"
+    methods = "C3F,C3F-Reptile,C3F-mean,DCG-scratch,QMIX-transfer,C3F-QMIX"
     args = [*TINY, "--seeds", "0", "--sequences", "1,2", "--methods", methods, "--outdir", str(tmp_path)]
     result = _run(*args)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -247,10 +247,10 @@ def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path
     labels = methods.split(",")
     assert list(rows) == [(k, m) for k in ("1", "2") for m in labels]
     for k in ("1", "2"):
-        # from scratch nothing trains before the meta-test; C3F and its Reptile ablation meta-update
+        # from scratch nothing trains before the meta-test; C3F and its Reptile and mean ablations use
         # the same meta-training runs (one MetaLearner per algorithm), so their ACT is the same
         assert rows[k, "DCG-scratch"][2] == "n/a"
-        assert rows[k, "C3F"][2] == rows[k, "C3F-Reptile"][2] != "n/a"
+        assert rows[k, "C3F"][2] == rows[k, "C3F-Reptile"][2] == rows[k, "C3F-mean"][2] != "n/a"
         for label in ("QMIX-transfer", "C3F-QMIX"):
             assert CELL.match(rows[k, label][2]), rows[k, label]
         for name in (f"learning_curve_seq{k}.png", f"trajectories_seq{k}.png"):
@@ -260,7 +260,7 @@ def test_methods_of_several_algorithms_and_protocols_over_two_sequences(tmp_path
     assert sorted(p.name for p in run.iterdir()) == ["seq1", "seq2"]
     assert sorted(p.name for p in (run / "seq1").iterdir()) == ["dcg", "qmix"]
     dcg = {p.stem for p in (run / "seq1" / "dcg" / "seed0" / "checkpoints").glob("*.pt")}
-    assert {"meta_train_0", "meta_test", "meta_test_reptile", "scratch_test"} <= dcg
+    assert {"meta_train_0", "meta_test", "meta_test_reptile", "meta_test_mean", "scratch_test"} <= dcg
     assert not any(name.startswith("transfer") for name in dcg)
     qmix = {p.stem for p in (run / "seq1" / "qmix" / "seed0" / "checkpoints").glob("*.pt")}
     assert {"meta_train_0", "meta_test", "transfer_train_0", "transfer_test"} <= qmix

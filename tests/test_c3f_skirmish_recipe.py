@@ -187,6 +187,19 @@ def test_paper_switch_and_flags_beside_it():
     assert not recipe.parse_config(["--no-anchor"]).anchor
     none = recipe.parse_config(["--methods", "none"])  # the anchor alone
     assert recipe.method_list(none) == [] and recipe.labels(none) == [recipe.ANCHOR]
+    # "all" is Fig. 6's five; the ablation without a meta-update is asked for by name
+    assert recipe.method_list(recipe.parse_config(["--methods", "all"])) == [
+        "C3F",
+        "DCG",
+        "QMIX",
+        "DICG",
+        "RODE",
+    ]
+    mean = recipe.parse_config(["--methods", "C3F,C3F-mean"])
+    assert [recipe.METHODS[m].make_protocol().label for m in recipe.method_list(mean)] == [
+        "c3f-maml",
+        "c3f-mean",
+    ]
 
 
 def test_the_methods_runs_and_the_anchors_are_kept_apart():
@@ -201,9 +214,9 @@ def test_the_methods_runs_and_the_anchors_are_kept_apart():
 
 
 def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise():
-    """A run made before --meta-updates and --meta-targets existed had 1 and "self": with those
-    values its folder's hash is the one computed without them; another value is another folder,
-    and the learner gets the values."""
+    """A run made before --meta-updates, --meta-targets and --compile-max-plus existed had 1,
+    "self" and the eager max-plus: with those values its folder's hash is the one computed without
+    them; another value is another folder, and the learner (or its DCG algorithm) gets the value."""
     base = recipe.parse_config([])
     settings = dataclasses.asdict(base)
     skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets", "compile_max_plus"}

@@ -274,7 +274,7 @@ class MetaLearner:
 
     Keyword Args:
         trainer: the :class:`~c3f.meta.TrainerConfig` of every training run (default ``TrainerConfig()``).
-        mode: ``"maml"``, ``"fomaml"``, ``"reptile"`` or ``"multitask"``.
+        mode: ``"maml"``, ``"fomaml"``, ``"reptile"``, ``"multitask"`` or ``"mean"``.
         rates: the :class:`~c3f.meta.MetaRates`; groups it does not name get the algorithm's
             :meth:`~c3f.algorithms.Algorithm.default_group_rates` (DCG: payoff ``0.8 * beta``).
         meta_train_episodes: episodes per meta-training sub-task (paper: 200).
@@ -578,14 +578,20 @@ class MetaLearner:
         targets: str | None = None,
     ) -> TensorDict:
         """The meta policy ``theta_m``: the sub-tasks' mean, then ``meta_updates`` meta steps of
-        ``mode`` (default: the learner's) with ``rates`` and MAML losses bootstrapped from
+        ``mode`` (default: the learner's; Reptile's steps start from the runs' common init
+        ``theta_0`` instead, see below) with ``rates`` and MAML losses bootstrapped from
         ``targets`` (``"self"`` or ``"sub-task"``; defaults: the learner's ``rates`` and
         ``meta_targets``). How far the steps moved ``theta_m`` from the mean (L2, per parameter
         group and ``all``) is shown on the progress line and, when ``mode``, ``rates`` and
         ``targets`` are all left to the learner (None, or the learner's mode), logged under
         ``meta_update/moved_from_mean/<group>``: other settings, even equal ones passed
         explicitly, are a question asked of the runs (e.g. which rates to choose, or an ablation's
-        mode), not part of the run's record."""
+        mode), not part of the run's record.
+
+        Reptile's outer step moves the point the sub-tasks were trained from towards them:
+        ``theta_0 + beta * mean_i(theta_i - theta_0)``, so beta 1 gives their mean and a small beta
+        stays near the untrained ``theta_0``. (Taken from the mean, the step would be zero whatever
+        beta: Reptile would be the ``"mean"`` ablation under another name.)"""
         mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
@@ -596,6 +602,8 @@ class MetaLearner:
         targets = self.meta_targets if targets is None else _check_meta_targets("targets", targets)
         task_params = [r.params for r in results]
         theta = mean = _mean_params(task_params)
+        if mode is MetaMode.REPTILE:
+            theta = self.initial_params()
         with _seeded(derive_seed(self.seed, _META_UPDATE)):
             loss = self.algorithm.build(_make_env(self.train_tasks[0])).loss
         groups = parameter_group_map(loss, theta)

@@ -131,6 +131,9 @@ class MetaMode(str, Enum):
     * ``"multitask"``: the ablation without a meta-update. Its training -- one network trained on
       all sub-tasks' data -- happens in the orchestration; here it only means that the meta
       parameters are left as they are.
+    * ``"mean"``: the ablation that keeps C3F's averaging and drops its meta-update: the meta
+      policy is the element-wise mean of the sub-task policies (MAML's starting point), left as
+      it is.
 
     Examples:
         >>> MetaMode("fomaml").first_order, MetaMode("maml").first_order
@@ -138,13 +141,14 @@ class MetaMode(str, Enum):
         >>> MetaMode("sgd")
         Traceback (most recent call last):
         ...
-        ValueError: mode='sgd'; expected one of ('maml', 'fomaml', 'reptile', 'multitask')
+        ValueError: mode='sgd'; expected one of ('maml', 'fomaml', 'reptile', 'multitask', 'mean')
     """
 
     MAML = "maml"
     FOMAML = "fomaml"
     REPTILE = "reptile"
     MULTITASK = "multitask"
+    MEAN = "mean"
 
     @classmethod
     def _missing_(cls, value: object) -> MetaMode:
@@ -164,8 +168,8 @@ class MetaMode(str, Enum):
 
     @property
     def updates_meta_params(self) -> bool:
-        """False for the ``multitask`` ablation, which has no meta-update."""
-        return self is not MetaMode.MULTITASK
+        """False for the ``multitask`` and ``mean`` ablations, which have no meta-update."""
+        return self not in (MetaMode.MULTITASK, MetaMode.MEAN)
 
 
 class MetaTask(NamedTuple):
@@ -495,7 +499,7 @@ def meta_step(
       ``loss`` and ``tasks``; ``rates.alpha`` is the inner step; ``inner_steps`` and
       ``max_grad_norm`` are passed on).
     * ``"reptile"``: :func:`reptile_update` (needs ``task_params``).
-    * ``"multitask"``: no meta-update; a copy of ``meta_params``.
+    * ``"multitask"``, ``"mean"``: no meta-update; a copy of ``meta_params``.
 
     Raises:
         ValueError: an unknown mode, or the inputs that mode needs are missing or empty.

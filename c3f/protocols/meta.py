@@ -1,5 +1,6 @@
 """C3F: meta-training, the meta-update, meta-testing (paper Fig. 2), with MAML, first-order MAML
-or Reptile; the meta-training runs are shared by the three (same checkpoints)."""
+or Reptile, or none (the mean of the sub-task policies); the meta-training runs are shared by the
+four (same checkpoints)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ class MetaLearning(Protocol):
     into the meta policy, fine-tuned on the meta-testing task.
 
     Args:
-        mode: ``"maml"`` (C3F), ``"fomaml"`` or ``"reptile"`` (its ablations).
+        mode: ``"maml"`` (C3F), ``"fomaml"``, ``"reptile"`` or ``"mean"`` (its ablations; ``"mean"``
+            fine-tunes the element-wise mean of the sub-task policies, with no meta-update).
     """
 
     name = "c3f"
@@ -25,7 +27,7 @@ class MetaLearning(Protocol):
         self.mode = MetaMode(mode)
         if self.mode is MetaMode.MULTITASK:
             raise ValueError(
-                "mode='multitask'; expected 'maml', 'fomaml' or 'reptile' (multitask is its own protocol)"
+                "mode='multitask'; expected 'maml', 'fomaml', 'reptile' or 'mean' (multitask is its own protocol)"
             )
 
     @property

@@ -21,7 +21,7 @@ from c3f.meta import (
     parameter_group_map,
 )
 from c3f.meta.learner import _META_UPDATE
-from c3f.meta.maml import meta_step
+from c3f.meta.maml import MetaMode, meta_step
 
 TINY = {"hidden_size": 8, "eps_anneal_steps": 20}
 TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 8, "target_update_episodes": 3}
@@ -73,7 +73,7 @@ def _groups(learner, params):
 
 
 # -- determinism and the phases -------------------------------------------------------------------
-@pytest.mark.parametrize("mode", ["maml", "fomaml", "reptile", "multitask"])
+@pytest.mark.parametrize("mode", ["maml", "fomaml", "reptile", "multitask", "mean"])
 def test_same_seed_same_meta_params_and_meta_test(mode):
     a = _learner(_matrix2(), mode=mode).run()
     b = _learner(_matrix2(), mode=mode).run()
@@ -232,6 +232,34 @@ def test_reptile_beta_one_one_task_gives_the_task_params():
     learner = _learner(mode="reptile", rates=MetaRates(alpha=0.0, beta=1.0, groups={"payoff": 1.0}))
     results = learner.meta_train()
     assert _equal(learner.meta_update(results), results[0].params)
+
+
+def test_reptile_steps_from_the_runs_common_init_towards_their_mean():
+    """Reptile's outer step, hand-computed per parameter: ``theta_0 + beta_g * (mean - theta_0)``
+    with ``theta_0`` the init both sub-task runs started from; from the mean (MAML's start) the
+    step would be zero and Reptile the mean whatever beta. Two steps: ``(1 - beta)**2`` of the way
+    left."""
+    rates = MetaRates(alpha=0.0, beta=0.5, groups={"payoff": 0.25})
+    for steps in (1, 2):
+        learner = _learner(_matrix2(), mode="reptile", rates=rates, meta_updates=steps)
+        results = learner.meta_train()
+        meta, init = learner.meta_update(results), learner.initial_params()
+        groups = _groups(learner, meta)
+        for key, group in groups.items():
+            mean = (results[0].params[key] + results[1].params[key]) / 2
+            left = (1 - (0.25 if group == "payoff" else 0.5)) ** steps
+            torch.testing.assert_close(meta[key], mean + left * (init[key] - mean))
+        assert not _equal(meta, _learner(_matrix2(), mode="mean").meta_update(results))
+
+
+@pytest.mark.parametrize("rates", [MetaRates(alpha=0.1, beta=0.5), MetaRates(alpha=0.0, beta=0.0)])
+def test_the_mean_ablation_is_the_element_wise_mean_of_the_sub_task_runs(rates):
+    learner = _learner(_matrix2(), mode="mean", rates=rates, meta_updates=3)
+    results = learner.meta_train()
+    meta = learner.meta_update(results)
+    for key, value in meta.items(True, True):
+        torch.testing.assert_close(value, (results[0].params[key] + results[1].params[key]) / 2)
+    assert not MetaMode("mean").updates_meta_params and not MetaMode("mean").uses_meta_gradient
 
 
 def test_beta_payoff_zero_keeps_the_payoff_params_of_the_initial_meta_policy():

@@ -438,7 +438,7 @@ def test_bad_inputs_raise_value_errors():
     groups = parameter_group_map(loss)
     rates = MetaRates(alpha=0.1, beta=0.1)
     with pytest.raises(
-        ValueError, match=r"mode='sgd'; expected one of \('maml', 'fomaml', 'reptile', 'multitask'\)"
+        ValueError, match=r"mode='sgd'; expected one of \('maml', 'fomaml', 'reptile', 'multitask', 'mean'\)"
     ):
         MetaMode("sgd")
     with pytest.raises(ValueError, match="mode='reptil'"):

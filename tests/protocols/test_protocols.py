@@ -54,7 +54,7 @@ def test_c3f_is_the_learners_run():
     assert len(out.train_results) == len(SEQ.train_tasks)
 
 
-@pytest.mark.parametrize("mode", ["fomaml", "reptile"])
+@pytest.mark.parametrize("mode", ["fomaml", "reptile", "mean"])
 def test_the_ablations_share_the_meta_training_runs(mode, tmp_path):
     # MAML first, then the ablation in the same workdir: the meta-training runs are loaded, and the
     # result equals a fresh learner's with that mode.
