@@ -105,6 +105,8 @@ def main() -> None:
     loss = DCGLoss(net)
     optimizer = torch.optim.Adam(loss.parameters(), 5e-4)
     td = episodes(args.batch, args.steps, args.agents, args.obs, args.actions)
+    # the loss's own (private) test of whether a batch is one stream per episode, so that the
+    # benchmark times the path training takes
     network_input = td.select(*loss._network_in_keys, strict=False)
     next_input = td.get("next").select(*loss._network_in_keys, strict=False)
     if loss._extended_sequence(td, network_input, next_input) is None:
