@@ -257,3 +257,46 @@ def test_a_ray_worker_killed_mid_job_is_retried_resumes_and_gives_the_uninterrup
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-3000:]
     _same_runs(tmp_path, uninterrupted[0])
+
+
+def _wait_for_a_finished_sub_task_run(outdir: Path, proc: subprocess.Popen, timeout=300) -> Path:
+    """Until the first meta-training run's checkpoint holds its last episode (the job goes on with
+    the next sub-task); returns that file."""
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        for path in (outdir / "runs").rglob("checkpoints/meta_train_1.pt"):
+            return path.with_name("meta_train_0.pt")  # the second run starts once the first has ended
+        time.sleep(0.05)
+    raise AssertionError(f"no meta-training run finished while the job ran (exit {proc.poll()})")
+
+
+@pytest.mark.slow
+def test_a_lost_node_of_a_ray_cluster_is_replaced_and_its_job_resumes_with_the_uninterrupted_result(
+    tmp_path, uninterrupted
+):
+    """A multi-node cluster on this machine (``ray.cluster_utils.Cluster``: a head without CPUs and
+    one worker node, each its own raylet): the recipe joins it with ``--address`` and its job runs
+    on the worker node. That node is removed mid-job (its raylet and workers killed, no last
+    checkpoint) and another one joins: Ray retries the task there, it resumes from the job's
+    checkpoints (the nodes share this machine's disk, as a cluster's nodes share a file system),
+    and the result is the uninterrupted run's."""
+    pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    try:
+        first = cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        proc = _start(tmp_path, "--backend", "ray", "--address", cluster.address)
+        finished = _wait_for_a_finished_sub_task_run(tmp_path, proc)
+        written = finished.stat().st_mtime_ns
+        assert proc.poll() is None, "the job ended before its node could be lost"
+        cluster.remove_node(first, allow_graceful=False)
+        cluster.add_node(num_cpus=1)
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
+        _same_runs(tmp_path, uninterrupted[0])
+        # resumed, not rerun: the first sub-task's run, finished before the loss, was not trained again
+        assert finished.stat().st_mtime_ns == written
+    finally:
+        cluster.shutdown()
