@@ -6,7 +6,10 @@ meta-testing sub-task). A method is an algorithm of ``c3f.algorithms`` trained b
 ``c3f.protocols`` (:data:`METHODS`):
 
 * ``C3F`` (DCG, meta-learning: one run per meta-training sub-task, the MAML meta-update, fine-tuning of
-  the meta policy on the meta-testing sub-task) and its ablations ``C3F-FOMAML``, ``C3F-Reptile``,
+  the meta policy on the meta-testing sub-task) and its ablations ``C3F-FOMAML``, ``C3F-Reptile``
+  (its outer rates are interpolation factors from the runs' common init towards their mean: at the
+  MAML rates of ``--beta-utility`` / ``--beta-payoff`` it stays near the untrained network; run it
+  with rates near 1),
   ``C3F-mean`` (the mean of the sub-task policies, no meta-update), ``DCG-multitask`` (one network on
   all sub-tasks, no meta-update) and ``DCG-scratch`` (the meta-testing sub-task alone, from a random
   init); ``C3F-QMIX`` is C3F's protocol over QMIX's parameter groups;

@@ -3,9 +3,11 @@ parameters of an uninterrupted run; SIGTERM / SIGINT stop it cleanly at a checkp
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -276,27 +278,41 @@ def test_a_lost_node_of_a_ray_cluster_is_replaced_and_its_job_resumes_with_the_u
 ):
     """A multi-node cluster on this machine (``ray.cluster_utils.Cluster``: a head without CPUs and
     one worker node, each its own raylet): the recipe joins it with ``--address`` and its job runs
-    on the worker node. That node is removed mid-job (its raylet and workers killed, no last
-    checkpoint) and another one joins: Ray retries the task there, it resumes from the job's
-    checkpoints (the nodes share this machine's disk, as a cluster's nodes share a file system),
-    and the result is the uninterrupted run's."""
+    on the worker node. That node is lost mid-job (its raylet removed, the task's process killed:
+    no last checkpoint) and another one joins: Ray retries the task there (a second task process
+    logs to the driver), it resumes from the job's checkpoints (the nodes share this machine's disk,
+    as a cluster's nodes share a file system), and the result is the uninterrupted run's."""
     pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    cluster = Cluster(
+        initialize_head=True,
+        head_node_args={"num_cpus": 0, "include_dashboard": False},
+        enable_token_auth=False,
+    )
+    proc = None
     try:
         first = cluster.add_node(num_cpus=1)
         cluster.wait_for_nodes()
         proc = _start(tmp_path, "--backend", "ray", "--address", cluster.address)
         finished = _wait_for_a_finished_sub_task_run(tmp_path, proc)
         written = finished.stat().st_mtime_ns
-        assert proc.poll() is None, "the job ended before its node could be lost"
+        pids = _ray_task_pids()
+        assert pids and proc.poll() is None, "the job ended before its node could be lost"
         cluster.remove_node(first, allow_graceful=False)
+        for pid in pids:  # the raylet's end does not stop its workers at once
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         cluster.add_node(num_cpus=1)
         out, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err[-3000:]
+        task_processes = set(re.findall(r"run_job_in_worker pid=(\d+)", out + err))
+        assert len(task_processes) >= 2, f"no retried task logged: {sorted(task_processes)}"
         _same_runs(tmp_path, uninterrupted[0])
         # resumed, not rerun: the first sub-task's run, finished before the loss, was not trained again
         assert finished.stat().st_mtime_ns == written
     finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.communicate()
         cluster.shutdown()

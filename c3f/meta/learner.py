@@ -6,8 +6,8 @@
    meta-training sub-task (seed derived from ``(seed, task index)``), one after another or in
    ``workers`` worker processes (same results); for ``multitask``, one run on all sub-tasks.
 2. :meth:`MetaLearner.meta_update`: integrates the sub-task policies into the meta policy
-   ``theta_m`` with :func:`~c3f.meta.meta_step` (MAML, first-order MAML, Reptile; ``multitask`` is
-   the ablation without a meta-update, see :class:`MetaLearner`).
+   ``theta_m`` with :func:`~c3f.meta.meta_step` (MAML, first-order MAML, Reptile; ``multitask`` and
+   ``mean`` are the ablations without a meta-update, see :class:`MetaLearner`).
 3. :meth:`MetaLearner.meta_test`: fine-tunes ``theta_m`` on the meta-testing sub-task, recording the
    per-episode training returns and a periodic greedy evaluation.
 
@@ -34,7 +34,7 @@ import math
 import multiprocessing
 import os
 import tempfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -168,6 +168,25 @@ def fine_tune_files(stack: contextlib.ExitStack, path: Path | None, name: str) -
     return path, evals_path, evals
 
 
+def check_evaluated_start(evals_path: Path, evaluated: Mapping, start: TensorDictBase) -> None:
+    """Refuses saved evaluations whose first one (episode 0) was of other parameters than this
+    fine-tuning's ``start``: they belong to another fine-tuning (e.g. of a changed protocol, whose
+    checkpoint was deleted but not its evaluations), and would be reported as this one's. A
+    tolerance, not bit equality: a start recomputed with another thread count may differ in the
+    last bits."""
+    saved = TensorDict(dict(evaluated))
+    keys = sorted(start.keys(True, True), key=str)
+    same = sorted(saved.keys(True, True), key=str) == keys and all(
+        torch.allclose(saved.get(k), start.get(k).detach(), rtol=1e-4, atol=1e-6) for k in keys
+    )
+    if not same:
+        raise CheckpointError(
+            f"{evals_path} holds the evaluations of a fine-tuning from other parameters than this "
+            f"one's start; delete it with the fine-tuning checkpoint beside it (and its .prev files) "
+            "to fine-tune afresh"
+        )
+
+
 def _mean_params(params: Sequence[TensorDictBase]) -> TensorDict:
     keys = list(params[0].keys(True, True))
     return TensorDict(
@@ -237,10 +256,13 @@ class MetaLearner:
     **Initial meta policy.** The paper integrates the trained sub-task policies into the meta
     policy but an initial ``theta_m`` for eqs. (4)-(5) must be chosen: here it is the element-wise
     mean of the sub-task parameters ``theta_i`` (all sub-tasks of a sequence share the network
-    shape). MAML / first-order MAML then take ``meta_updates`` steps of eq. (5) from it; Reptile
-    takes ``meta_updates`` steps of ``theta_m + beta * mean_i(theta_i - theta_m)`` (after the first
-    step from the mean, further steps change nothing: the mean is Reptile's fixed point; with one
-    task the result is that task's parameters).
+    shape). MAML / first-order MAML then take ``meta_updates`` steps of eq. (5) from it. Reptile
+    starts where the sub-task runs started, their common init ``theta_0``, and takes
+    ``meta_updates`` steps of ``theta_m + beta * mean_i(theta_i - theta_m)`` (the same trained
+    ``theta_i`` each time: k steps leave ``(1 - beta)**k`` of the way from ``theta_0`` to the mean;
+    beta 1 gives the mean, with one task that task's parameters). Its rates are interpolation
+    factors, not MAML's step sizes: at MAML's small rates Reptile stays near the untrained
+    ``theta_0``. The ``mean`` ablation is the mean itself.
 
     **MAML batches.** Per meta-update step and sub-task, ``support_batch_episodes +
     query_batch_episodes`` distinct episodes are drawn from that sub-task's replay buffer (torch
@@ -591,7 +613,8 @@ class MetaLearner:
         Reptile's outer step moves the point the sub-tasks were trained from towards them:
         ``theta_0 + beta * mean_i(theta_i - theta_0)``, so beta 1 gives their mean and a small beta
         stays near the untrained ``theta_0``. (Taken from the mean, the step would be zero whatever
-        beta: Reptile would be the ``"mean"`` ablation under another name.)"""
+        beta: Reptile would be the ``"mean"`` ablation under another name.) For Reptile the logged
+        ``moved_from_mean`` is its result's distance from the mean, which shrinks as beta grows."""
         mode = self.mode if mode is None else MetaMode(mode)
         if len(results) == 0:
             raise ValueError("results is empty; expected the RunResult of at least one sub-task")
@@ -716,6 +739,7 @@ class MetaLearner:
                 evals = {"eval_at": [], "eval_returns_all": [], "eval_params": []}
             if not evals["eval_at"]:
                 self._record_eval(evals, 0, init, evals_path)
+            check_evaluated_start(evals_path, evals["eval_params"][0], init)
             desc = f"{name.replace('_', '-')} {_task_name(self.test_task)}"
             bar = stack.enter_context(self._bar(desc, stops[-1]))
             result = None

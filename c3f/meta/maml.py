@@ -12,7 +12,8 @@ which batches and parameters to pass and when to commit the returned parameters,
 * :func:`meta_update`: eq. (5)'s step with one rate per module group, ``theta_m <- theta_m - beta_g * g``
   (for DCG ``beta_u`` for the utility module, ``beta_p`` for the payoff module, see :class:`MetaRates`).
 * :func:`reptile_update`: ``theta_m <- theta_m + beta_g * mean_i(theta_i - theta_m)`` per module.
-* :class:`MetaMode` and :func:`meta_step`: ``"maml"``, ``"fomaml"``, ``"reptile"``, ``"multitask"``.
+* :class:`MetaMode` and :func:`meta_step`: ``"maml"``, ``"fomaml"``, ``"reptile"``, ``"multitask"``,
+  ``"mean"``.
 * :func:`parameter_group_map`: the module group of each parameter, from the loss's
   ``parameter_groups()`` (e.g. DCG's ``encoder`` / ``utility`` / ``payoff``, QMIX's ``mixer``).
 """

@@ -56,6 +56,7 @@ from c3f.meta.learner import (
     MetaResult,
     TransferResult,
     _task_name,
+    check_evaluated_start,
     checkpoint_file,
     evaluation_stops,
     fine_tune_files,
@@ -287,6 +288,8 @@ class PopulationMetaLearner:
                 )
             if not evals["eval_at"]:
                 self._record_evals(evals, 0, list(inits), evals_path)
+            for member_evals, member_init in zip(evals["members"], inits, strict=True):
+                check_evaluated_start(evals_path, member_evals["eval_params"][0], member_init)
             bar = stack.enter_context(self._bar(name.replace("_", "-"), stops[-1] * len(members)))
             results = None
             for stop in stops:

@@ -1,7 +1,7 @@
 """The protocols of the paper's comparisons, as modules composed from the meta-learner's phases.
 
 :data:`PROTOCOLS` names them: ``c3f`` (:class:`MetaLearning`, with ``mode`` ``maml`` / ``fomaml``
-/ ``reptile``), ``transfer`` (:class:`SequentialTransfer`), ``multitask``
+/ ``reptile`` / ``mean``), ``transfer`` (:class:`SequentialTransfer`), ``multitask``
 (:class:`MultitaskFineTune`) and ``scratch`` (:class:`FromScratch`). Every one runs with any
 algorithm of :mod:`c3f.algorithms`: "C3F with QMIX" is ``MetaLearning().run(learner)`` on a
 learner built with QMIX.

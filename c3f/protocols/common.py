@@ -77,8 +77,8 @@ class Method:
     Attributes:
         algorithm: a :data:`c3f.algorithms.ALGORITHMS` name.
         protocol: a :data:`c3f.protocols.PROTOCOLS` name.
-        mode: the meta-update of the ``"c3f"`` protocol (``"maml"``, ``"fomaml"``, ``"reptile"``);
-            None for the other protocols.
+        mode: the meta-update of the ``"c3f"`` protocol (``"maml"``, ``"fomaml"``, ``"reptile"``,
+            ``"mean"``); None for the other protocols.
 
     Examples:
         >>> Method("dcg", "c3f", "reptile").make_protocol().label

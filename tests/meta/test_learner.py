@@ -155,6 +155,26 @@ def test_other_rates_give_their_meta_policy_and_leave_the_runs_log_alone(tmp_pat
         learner.meta_update(results, rates=0.5)
 
 
+def test_evaluations_of_a_fine_tuning_from_another_start_are_refused(tmp_path):
+    """A fine-tuning's saved evaluations stand for its start: those left behind by a fine-tuning of
+    other parameters (its checkpoint deleted, as a refusal of it advises) are refused, naming the
+    file, rather than reported as this one's; the same start resumes from them."""
+    from c3f.checkpoint import CheckpointError, backup_path
+
+    learner = _learner(workdir=tmp_path)
+    start = learner.initial_params()
+    first = learner.fine_tune(start, "probe")
+    checkpoint = next(tmp_path.rglob("probe.pt"))
+    checkpoint.unlink()
+    backup_path(checkpoint).unlink(missing_ok=True)
+    with pytest.raises(
+        CheckpointError, match=r"probe_evals\.pt holds the evaluations of a fine-tuning from other"
+    ):
+        learner.fine_tune(start.apply(lambda t: t + 0.1), "probe")
+    again = learner.fine_tune(start, "probe")  # the same start: its evaluations are reused
+    assert again.eval_returns_all == first.eval_returns_all
+
+
 def test_a_rerun_leaves_one_copy_of_every_logged_series(tmp_path):
     # The learner logs a whole series at a time and a rerun (or a resume, or a script reading
     # the run back) loads the finished phases and logs them again: the files must not grow.

@@ -237,3 +237,18 @@ def test_one_set_of_parameters_per_member():
         pop.fine_tune(pop.initial_params()[:1], "meta_test")
     with pytest.raises(ValueError, match="results"):
         pop.meta_update([[]])
+
+
+def test_a_populations_evaluations_of_another_start_are_refused(tmp_path):
+    """As for one learner: evaluations left by a fine-tuning of other starts are refused, here
+    when one member's start differs."""
+    from c3f.checkpoint import CheckpointError, backup_path
+
+    pop = population([0, 1], workdir=tmp_path)
+    starts = [member.initial_params() for member in pop.members]
+    pop.fine_tune(starts, "probe")
+    checkpoint = next(tmp_path.rglob("probe.pt"))
+    checkpoint.unlink()
+    backup_path(checkpoint).unlink(missing_ok=True)
+    with pytest.raises(CheckpointError, match="from other parameters than this one's start"):
+        pop.fine_tune([starts[0], starts[1].apply(lambda t: t + 0.1)], "probe")
