@@ -24,6 +24,7 @@ __all__ = [
     "RecordingDCG",
     "fake_dcg_batch",
     "fake_episodes",
+    "padded_episodes",
     "params_equal",
     "reference_joint_q",
     "reference_max_plus",
@@ -216,6 +217,65 @@ def fake_episodes(
         {
             "agents": now,
             "state": torch.randn(b, t, state_size, generator=g),
+            "is_init": is_init,
+            "collector": TensorDict({"mask": valid}, [b, t]),
+            "next": TensorDict(step, [b, t]),
+        },
+        [b, t],
+    )
+
+
+def padded_episodes(
+    lengths: list[int],
+    time: int,
+    n_agents: int,
+    n_actions: int,
+    observation_size: int,
+    *,
+    seed: int = 0,
+) -> TensorDict:
+    """Whole episodes of the given ``lengths`` as a replay stores them, ``[len(lengths), time]``.
+
+    One stream per episode (each step's next observation is the following step's observation, as
+    a collector writes them), random available actions (action 0 always), the taken actions
+    available; episode 0 terminates at its last real step, the others are cut there by the time
+    limit (done, not terminated); after the last real step zeros and all-False action masks, as
+    ``tensordict.pad`` leaves them, and ``("collector", "mask")`` False.
+
+    Examples:
+        >>> td = padded_episodes([3, 1], 4, n_agents=2, n_actions=3, observation_size=2)
+        >>> td["collector", "mask"].sum(-1).tolist(), td["next", "done"].squeeze(-1)[1].tolist()
+        ([3, 1], [True, False, False, False])
+    """
+    if not lengths or any(not 1 <= length <= time for length in lengths):
+        raise ValueError(f"lengths={lengths!r}; expected a non-empty list of lengths in [1, {time}]")
+    g = torch.Generator().manual_seed(seed)
+    b, t, n, a = len(lengths), time, n_agents, n_actions
+    valid = torch.arange(t) < torch.tensor(lengths).unsqueeze(-1)  # [b, t]
+    stream = torch.randn(b, t + 1, n, observation_size, generator=g)
+    available = torch.rand(b, t + 1, n, a, generator=g) > 0.3
+    available[..., 0] = True
+    real = torch.cat([valid, valid[:, -1:]], 1)
+    real[torch.arange(b), torch.tensor(lengths)] = True  # the next observation of the last real step
+    stream, available = stream * real[..., None, None], available & real[..., None, None]
+
+    def agents(at: slice) -> TensorDict:
+        return TensorDict({"observation": stream[:, at], "action_mask": available[:, at]}, [b, t, n])
+
+    now, nxt = agents(slice(0, t)), agents(slice(1, t + 1))
+    taken = torch.multinomial(available[:, :t].clamp(min=1e-9).float().view(-1, a), 1, generator=g)
+    now["action"] = taken.view(b, t, n) * valid[..., None]
+    last = torch.zeros(b, t, 1, dtype=torch.bool)
+    last[torch.arange(b), torch.tensor(lengths) - 1] = True
+    terminated = last.clone()
+    terminated[1:] = False
+    is_init = torch.zeros(b, t, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    step = {"agents": nxt, "reward": torch.randn(b, t, 1, generator=g) * valid[..., None]}
+    step |= {"done": last, "terminated": terminated, "truncated": last & ~terminated}
+    return TensorDict(
+        {
+            "agents": now,
             "is_init": is_init,
             "collector": TensorDict({"mask": valid}, [b, t]),
             "next": TensorDict(step, [b, t]),

@@ -375,9 +375,9 @@ def max_plus(
         iterations: number of message-passing iterations (>= 0; 0 gives the utility argmax).
         anytime: keep the best joint action seen instead of the last iteration's.
         normalize: normalise messages after each iteration.
-        compile: run it through ``torch.compile`` (one compilation per input shape and mask
-            combination, seconds each; then several times faster). The result is the same up to
-            float rounding.
+        compile: run it through ``torch.compile`` (one compilation per graph size, number of
+            actions and mask combination, seconds each, whatever the number of states; then
+            several times faster). The result is the same up to float rounding.
 
     Returns:
         int64 ``[*B, n]`` joint actions.
@@ -408,12 +408,21 @@ def max_plus(
     b = math.prod(batch)
     device = utilities.device
     senders, receivers, reverse = graph.directed_edges(device)
-    solve = _get_compiled_solve() if compile else _solve
-    actions = solve(
+    flat = [
         utilities.reshape(b, n, a),
         payoffs.reshape(b, n_edges, a, a),
         None if action_mask is None else action_mask.reshape(b, n, a),
         None if edge_mask is None else edge_mask.reshape(b, n_edges),
+    ]
+    solve = _solve
+    if compile:
+        solve = _get_compiled_solve()
+        if b > 1:  # one graph for every number of states (dynamo specialises sizes 0 and 1)
+            for x in flat:
+                if x is not None:
+                    torch._dynamo.mark_dynamic(x, 0)
+    actions = solve(
+        *flat,
         senders,
         receivers,
         reverse,

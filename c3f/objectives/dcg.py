@@ -314,18 +314,42 @@ class DCGLoss(EpisodeTDLoss):
 
         bootstrap = self._bootstrap(tensordict, online_next, params, target_params)
         with torch.no_grad():
-            next_value = dcg_bootstrap_value(
+            inputs = (
                 bootstrap.online.get(keys.utilities),
                 bootstrap.online.get(keys.payoffs),
                 bootstrap.target.get(keys.utilities),
                 bootstrap.target.get(keys.payoffs),
-                self.graph,
                 bootstrap.available,
                 self._edge_mask(tensordict.get("next")),
                 bootstrap.target.get(keys.state_value) if self._state_value else None,
-                **self.max_plus_kwargs,
             )
+            next_value = self._bootstrap_value(inputs, q_taken.shape, mask)
             target = self.td_target(tensordict, next_value)
 
         loss = masked_td_loss(q_taken, target, mask, self.loss_function)
         return td_summary(q_taken, target, mask, loss)
+
+    def _bootstrap_value(
+        self, inputs: tuple[torch.Tensor | None, ...], batch: torch.Size, mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        """:func:`dcg_bootstrap_value` ``[*B]`` from ``inputs`` (its tensor arguments in order,
+        each ``[*B, ...]``), computed at the real steps of ``mask`` alone; 0 at padded steps.
+
+        In whole padded episodes (each one's last real step done, where every estimator stops) a
+        padded step's bootstrap value reaches no target of a real step, so its max-plus is wasted
+        work: about half of the steps of a replay of battles (the episode limit against how long
+        most battles last). Max-plus solves each state on its own, so the real steps' values are
+        those of the whole batch."""
+        rows = None
+        if mask is not None and values_checkable():  # under vmap no data-dependent selection
+            real = _step_shaped("mask", mask, batch).reshape(-1)
+            if not bool(real.all()):
+                rows = real.nonzero().squeeze(-1)
+        if rows is None:
+            return dcg_bootstrap_value(*inputs[:4], self.graph, *inputs[4:], **self.max_plus_kwargs)
+        dims = len(batch)
+        at_rows = [None if x is None else x.reshape(batch.numel(), *x.shape[dims:])[rows] for x in inputs]
+        value = inputs[0].new_zeros(batch.numel())
+        if rows.numel():
+            value[rows] = dcg_bootstrap_value(*at_rows[:4], self.graph, *at_rows[4:], **self.max_plus_kwargs)
+        return value.reshape(batch)

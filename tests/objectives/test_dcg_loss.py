@@ -50,12 +50,12 @@ def _manual_rollout(net, td):
     hidden = torch.zeros(b, N, net.encoder.hidden_size)
     now, nxt = [], []
     for k in range(t):
-        step = td[:, k].select("agents", "state", "is_init").clone()
+        step = td[:, k].select("agents", "state", "is_init", strict=False).clone()
         step["agents", "rnn_hidden"] = hidden
         out = net(step)
         hidden = out["next", "agents", "rnn_hidden"]
         now.append(out.select("agents", "payoffs", "state_value", strict=False))
-        after = td[:, k]["next"].select("agents", "state").clone()
+        after = td[:, k]["next"].select("agents", "state", strict=False).clone()
         after["agents", "rnn_hidden"] = hidden
         nxt.append(net(after).select("agents", "payoffs", "state_value", strict=False))
     return torch.stack(now, 1), torch.stack(nxt, 1)
@@ -335,3 +335,80 @@ def test_a_training_run_with_the_compiled_max_plus_matches_the_eager_run(monkeyp
     assert runs[0].episode_returns == runs[1].episode_returns
     for key, value in runs[0].params.items(True, True):
         torch.testing.assert_close(runs[1].params.get(key), value, rtol=1e-4, atol=1e-5)
+
+
+# -- padded episodes: the bootstrap at real steps only ----------------------------------------------
+LENGTHS, STORED = [7, 4, 2, 5], 8  # episode 0 terminates, the others are cut by the time limit
+
+
+def _spy_on_max_plus_states(monkeypatch) -> list[int]:
+    """The number of states of each max-plus call the loss makes."""
+    import c3f.objectives.dcg as dcg_module
+
+    states, solve = [], dcg_module.max_plus
+
+    def spied(utilities, *args, **kwargs):
+        states.append(utilities.shape[:-2].numel())
+        return solve(utilities, *args, **kwargs)
+
+    monkeypatch.setattr(dcg_module, "max_plus", spied)
+    return states
+
+
+def _full_batch_loss(net, loss, td, gamma, n_steps):
+    """The oracle: every step's bootstrap value (the padded ones too) by max-plus over the whole
+    batch, from a step-by-step rollout of the online and the target network, then the n-step
+    targets of :func:`n_step_target` and the masked mean."""
+    from c3f.objectives import masked_td_loss, n_step_target
+    from c3f.objectives.dcg import dcg_bootstrap_value
+
+    with torch.no_grad():
+        _, nxt = _manual_rollout(net, td)
+        with loss.target_value_network_params.to_module(net):
+            _, nxt_target = _manual_rollout(net, td)
+    now, _ = _manual_rollout(net, td)
+    mask = td["collector", "mask"]
+    available = td["next", "agents", "action_mask"] | ~mask[..., None, None]
+    next_value = dcg_bootstrap_value(
+        nxt["agents", "utilities"],
+        nxt["payoffs"],
+        nxt_target["agents", "utilities"],
+        nxt_target["payoffs"],
+        net.graph,
+        available,
+    )
+    flags = [td["next", key].squeeze(-1) for key in ("reward", "done", "terminated")]
+    target = n_step_target(flags[0], next_value, *flags[1:], gamma=gamma, n_steps=n_steps)
+    q_taken = joint_q(now["agents", "utilities"], now["payoffs"], net.graph, td["agents", "action"])
+    return masked_td_loss(q_taken, target, mask), target
+
+
+@pytest.mark.parametrize("n_steps", [1, 3])
+def test_the_bootstrap_is_solved_at_the_real_steps_alone_and_gives_the_whole_batch_loss(monkeypatch, n_steps):
+    from c3f.testing import padded_episodes
+
+    torch.manual_seed(0)
+    td = padded_episodes(LENGTHS, STORED, n_agents=N, n_actions=A, observation_size=F)
+    net = _net()
+    loss = _loss(net)
+    if n_steps == 1:
+        loss.make_value_estimator(gamma=0.9)
+    else:
+        loss.make_value_estimator("nstep", gamma=0.9, n_steps=n_steps)
+    with torch.no_grad():  # target parameters unlike the online ones
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(0.3 * torch.randn_like(p))
+    states = _spy_on_max_plus_states(monkeypatch)
+    out = loss(td)
+    assert states == [sum(LENGTHS)]  # one max-plus, over the 18 real steps of the 32 stored
+
+    expected, target = _full_batch_loss(net, loss, td, 0.9, n_steps)
+    mask = td["collector", "mask"]
+    torch.testing.assert_close(out["loss"], expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["target_value"], target[mask].mean(), rtol=1e-5, atol=1e-6)
+    params = list(loss.value_network_params.values(True, True))
+    got = torch.autograd.grad(out["loss"], params, allow_unused=True)
+    want = torch.autograd.grad(expected, list(net.parameters()), allow_unused=True)
+    named = dict(zip((".".join(k) for k in loss.value_network_params.keys(True, True)), got, strict=True))
+    for (name, _), g in zip(net.named_parameters(), want, strict=True):
+        torch.testing.assert_close(named[name], g, rtol=1e-4, atol=1e-6)
