@@ -72,6 +72,7 @@ from c3f.meta.training import (
     replay_state,
     run_fingerprint,
     task_list,
+    trim_padding,
 )
 from c3f.modules.population import PopulationPolicy
 from c3f.stopping import StopRequested, requested_signal, stop_requested
@@ -397,7 +398,7 @@ class _StackedLearner:
             return [dict.fromkeys(keys, float("nan")) for _ in range(S)]
         sums = torch.zeros(S, len(keys), dtype=torch.float64)
         for _ in range(updates):
-            sums += self.step([buffer.sample() for buffer in buffers])
+            sums += self.step([trim_padding(buffer.sample()) for buffer in buffers])
         return [dict(zip(keys, (sums[s] / updates).tolist(), strict=True)) for s in range(S)]
 
     def step(self, batches: list[TensorDictBase]) -> torch.Tensor:

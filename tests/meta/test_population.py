@@ -90,6 +90,22 @@ def test_two_updates_equal_separate_runs_updates(name, optimizer, task):
                     )
 
 
+def test_members_learn_from_batches_cut_after_their_longest_episode(monkeypatch):
+    """As a separate run does (``trim_padding``): tasks of 4 and 6 steps in one replay, padded to 6."""
+    seen = []
+    step = _StackedLearner.step
+
+    def recording(self, batches):
+        seen.extend(batch["collector", "mask"] for batch in batches)
+        return step(self, batches)
+
+    monkeypatch.setattr(_StackedLearner, "step", recording)
+    tasks = [TASK.replace_config(max_steps=4), TASK]
+    PopulationTrainer(tasks, tiny("dcg"), TRAINER, episodes=8, seeds=[0, 1]).run()
+    assert seen and all(mask[:, -1].any() for mask in seen)
+    assert {mask.shape[-1] for mask in seen} == {4, 6}
+
+
 def test_clipping_binds_in_the_update_test():
     # Otherwise the equality above would not check the per-member clipping.
     trainer = population("dcg", [0, 1], episodes=4)

@@ -15,8 +15,10 @@ from c3f.algorithms import DCG, DCGConfig
 from c3f.checkpoint import read_checkpoint
 from c3f.envs import make_task
 from c3f.meta import RunResult, SubTaskTrainer, TrainerConfig, episode_seed
-from c3f.meta.training import load_replay_state, replay_buffer, replay_state
-from c3f.testing import RecordingDCG, params_equal
+from c3f.meta.training import load_replay_state, replay_buffer, replay_state, trim_padding
+from c3f.modules import CoordinationGraph, DCGValueNetwork
+from c3f.objectives import DCGLoss
+from c3f.testing import RecordingDCG, padded_episodes, params_equal
 
 TINY = {"hidden_size": 8, "eps_anneal_steps": 50}  # the algorithm's
 TINY_TRAINER = {"batch_episodes": 2, "buffer_episodes": 6, "target_update_episodes": 3}
@@ -398,6 +400,56 @@ def test_joint_training_alternates_the_tasks_into_one_buffer_padded_to_the_longe
     single = SubTaskTrainer(_nav(4, "I"), _dcg(), _config(), episodes=3, seed=1).run()
     listed = SubTaskTrainer([_nav(4, "I")], _dcg(), _config(), episodes=3, seed=1).run()
     assert params_equal(single.params, listed.params) and single.episode_returns == listed.episode_returns
+
+
+def test_trim_padding_cuts_a_batch_after_the_last_step_any_episode_fills():
+    td = padded_episodes([3, 5, 2], 8, n_agents=2, n_actions=3, observation_size=4)
+    cut = trim_padding(td)
+    assert cut.batch_size == (3, 5)
+    assert torch.equal(cut["agents", "observation"], td["agents", "observation"][:, :5])
+    assert torch.equal(cut["next", "agents", "observation"], td["next", "agents", "observation"][:, :5])
+    full = padded_episodes([3, 8], 8, n_agents=2, n_actions=3, observation_size=4)
+    assert trim_padding(full) is full
+    unmasked = full.exclude(("collector", "mask"))
+    assert trim_padding(unmasked) is unmasked
+    with pytest.raises(ValueError, match="expected episodes"):
+        trim_padding(td[:, 0])
+
+
+def test_the_dcg_loss_of_a_cut_batch_is_the_uncut_batchs():
+    td = padded_episodes([6, 3, 4], 10, n_agents=3, n_actions=4, observation_size=5, seed=2)
+    loss = DCGLoss(DCGValueNetwork(5, 4, CoordinationGraph.full(3), hidden_size=8), delay_value=False)
+    params = list(loss.value_network_params.values(True, True))
+    outs = [loss(batch) for batch in (td, trim_padding(td))]
+    assert trim_padding(td).batch_size == (3, 6)
+    grads = [torch.autograd.grad(out["loss"], params) for out in outs]
+    for key in ("loss", "td_error_abs", "q_value", "target_value"):
+        torch.testing.assert_close(outs[1][key], outs[0][key], rtol=1e-6, atol=1e-7)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_a_run_learns_from_batches_cut_after_their_longest_episode():
+    """Tasks of 4 and 6 steps in one replay (padded to 6): a batch of two 4-step episodes reaches
+    the loss as 4 steps, any batch with a 6-step one as 6; no batch ends in padding."""
+    tasks = [_nav(4, "I"), _nav(6, "II")]
+    algorithm = RecordingDCG(DCGConfig(**TINY))
+    seen = []
+    trainer = SubTaskTrainer(tasks, algorithm, _config(), episodes=9, seed=1)
+    build = algorithm.build
+
+    def build_and_record(env):
+        parts = build(env)
+        parts.loss.register_forward_hook(
+            lambda _m, args, _o: seen.append(args[0]["collector", "mask"].clone())
+        )
+        return parts
+
+    algorithm.build = build_and_record
+    trainer.run()
+    assert len(seen) == 9 - 2 + 1
+    assert all(mask[:, -1].any() for mask in seen)
+    assert {mask.shape[-1] for mask in seen} == {4, 6}
 
 
 def test_joint_training_refuses_tasks_of_different_sizes():
