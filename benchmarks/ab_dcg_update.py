@@ -14,13 +14,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import statistics
 import subprocess
 import time
 from pathlib import Path
 
 import torch
-from common import machine_description
+from common import machine_description, print_ms_per_update
 from tensordict import TensorDict
 
 from c3f.modules import CoordinationGraph, DCGValueNetwork
@@ -136,10 +135,7 @@ def main() -> None:
         f"DCG update on [{args.batch}, {args.steps}], {args.agents} agents, {args.actions} actions, "
         f"width {args.hidden}; ms per update over {args.rounds} rounds of {args.updates}"
     )
-    for name, t in times.items():
-        print(
-            f"{name:>12}  median {statistics.median(t) * 1e3:7.1f}  min {min(t) * 1e3:7.1f}  max {max(t) * 1e3:7.1f}"
-        )
+    print_ms_per_update(times)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import statistics
 import subprocess
 import sys
 import time
@@ -29,7 +28,7 @@ import types
 from pathlib import Path
 
 import torch
-from common import machine_description
+from common import machine_description, print_ms_per_update
 from torchrl.objectives import SoftUpdate
 
 from c3f.checkpoint import read_checkpoint
@@ -144,10 +143,7 @@ def main() -> None:
         f"{args.actions} actions, width {args.hidden}, max-plus {'compiled' if args.compile_max_plus else 'eager'}; "
         f"ms per update over {args.rounds} rounds of {args.updates}"
     )
-    for name, t in times.items():
-        print(
-            f"{name:>12}  median {statistics.median(t) * 1e3:7.1f}  min {min(t) * 1e3:7.1f}  max {max(t) * 1e3:7.1f}"
-        )
+    print_ms_per_update(times)
 
 
 if __name__ == "__main__":
