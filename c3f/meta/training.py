@@ -360,26 +360,34 @@ def replay_item(
 
 
 def trim_padding(batch: TensorDictBase) -> TensorDictBase:
-    """``batch`` ``[*B, T]`` (time last) cut after the last step that any of its episodes fills (pymarl's
-    ``max_t_filled``); a batch without a ``("collector", "mask")`` is returned as it is.
+    """``batch`` ``[*B, T]`` (time last) of whole padded episodes cut after the last step that any
+    of them fills (pymarl's ``max_t_filled``).
 
     Every episode is stored padded to the episode limit, but battles mostly end well before it: in a
     replay of 400 skirmish battles half the steps were padding, and the longest of 8 sampled battles
-    averaged 98 of 120 steps. The padded steps after the cut count in no loss (masked out, and no real
-    step bootstraps from them), so the loss is the uncut batch's up to float rounding.
+    averaged 98 of 120 steps. Where each episode's last real step is done, the padded steps after the
+    cut count in no loss (masked out, and every value estimator stops at ``done``), so the loss is
+    the uncut batch's up to float rounding. A batch without a ``("collector", "mask")``, or with a
+    real step before padding that is not done (a slice of an episode, whose n-step targets would
+    read on), is returned as it is.
 
     Examples:
         >>> mask = torch.tensor([[True, True, False, False], [True, False, False, False]])
-        >>> trim_padding(TensorDict({("collector", "mask"): mask}, [2, 4])).shape
+        >>> done = torch.tensor([[False, True, False, False], [True, False, False, False]])
+        >>> trim_padding(TensorDict({("collector", "mask"): mask, ("next", "done"): done}, [2, 4])).shape
         torch.Size([2, 2])
     """
-    mask = batch.get(_MASK_KEY, None)
-    if mask is None:
+    mask, done = batch.get(_MASK_KEY, None), batch.get(("next", "done"), None)
+    if mask is None or done is None:
         return batch
     if batch.batch_dims < 2:
         raise ValueError(f"the batch has batch size {tuple(batch.shape)}; expected episodes [*B, T]")
     stored = batch.shape[-1]
-    filled = mask.reshape(*batch.shape, -1).any(-1).reshape(-1, stored).any(0).nonzero()
+    real = mask.reshape(*batch.shape, -1).any(-1)
+    ends = real[..., :-1] & ~real[..., 1:]  # a real step followed by padding
+    if bool((ends & ~done.reshape(*batch.shape, -1).any(-1)[..., :-1]).any()):
+        return batch
+    filled = real.reshape(-1, stored).any(0).nonzero()
     steps = int(filled.max()) + 1 if filled.numel() else 1
     return batch if steps == stored else batch[..., :steps]
 

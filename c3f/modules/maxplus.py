@@ -376,8 +376,9 @@ def max_plus(
         anytime: keep the best joint action seen instead of the last iteration's.
         normalize: normalise messages after each iteration.
         compile: run it through ``torch.compile`` (one compilation per graph size, number of
-            actions and mask combination, seconds each, whatever the number of states; then
-            several times faster). The result is the same up to float rounding.
+            actions and mask combination, seconds each, for any number of states above one, and
+            one more for a single state; then several times faster). The result is the same up
+            to float rounding.
 
     Returns:
         int64 ``[*B, n]`` joint actions.

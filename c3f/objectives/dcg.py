@@ -323,28 +323,36 @@ class DCGLoss(EpisodeTDLoss):
                 self._edge_mask(tensordict.get("next")),
                 bootstrap.target.get(keys.state_value) if self._state_value else None,
             )
-            next_value = self._bootstrap_value(inputs, q_taken.shape, mask)
+            done = tensordict.get(("next", *_tuple(keys.done)))
+            next_value = self._bootstrap_value(inputs, q_taken.shape, mask, done)
             target = self.td_target(tensordict, next_value)
 
         loss = masked_td_loss(q_taken, target, mask, self.loss_function)
         return td_summary(q_taken, target, mask, loss)
 
     def _bootstrap_value(
-        self, inputs: tuple[torch.Tensor | None, ...], batch: torch.Size, mask: torch.Tensor | None
+        self,
+        inputs: tuple[torch.Tensor | None, ...],
+        batch: torch.Size,
+        mask: torch.Tensor | None,
+        done: torch.Tensor,
     ) -> torch.Tensor:
-        """:func:`dcg_bootstrap_value` ``[*B]`` from ``inputs`` (its tensor arguments in order,
-        each ``[*B, ...]``), computed at the real steps of ``mask`` alone; 0 at padded steps.
+        """:func:`dcg_bootstrap_value` ``[*B, T]`` from ``inputs`` (its tensor arguments in order,
+        each ``[*B, T, ...]``), computed at the real steps of ``mask`` alone (0 at padded steps)
+        where the padding only follows episode ends.
 
-        In whole padded episodes (each one's last real step done, where every estimator stops) a
-        padded step's bootstrap value reaches no target of a real step, so its max-plus is wasted
-        work: about half of the steps of a replay of battles (the episode limit against how long
-        most battles last). Max-plus solves each state on its own, so the real steps' values are
-        those of the whole batch."""
+        A padded step's bootstrap value then reaches no real step's target (every estimator stops
+        at ``done``), so its max-plus is wasted work: about half of the steps of a replay of battles
+        (the episode limit against how long most battles last). Max-plus solves each state on its
+        own, so the real steps' values are those of the whole batch. Where a real step before
+        padding is not done (e.g. a slice of an episode), an n-step or TD(lambda) target reads on
+        into the padding, and the whole batch is solved as before."""
         rows = None
         if mask is not None and values_checkable():  # under vmap no data-dependent selection
-            real = _step_shaped("mask", mask, batch).reshape(-1)
-            if not bool(real.all()):
-                rows = real.nonzero().squeeze(-1)
+            real = _step_shaped("mask", mask, batch)
+            ends = real[..., :-1] & ~real[..., 1:]  # a real step followed by padding
+            if not bool(real.all()) and not bool((ends & ~_step_shaped("done", done, batch)[..., :-1]).any()):
+                rows = real.reshape(-1).nonzero().squeeze(-1)
         if rows is None:
             return dcg_bootstrap_value(*inputs[:4], self.graph, *inputs[4:], **self.max_plus_kwargs)
         dims = len(batch)

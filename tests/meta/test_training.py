@@ -11,11 +11,17 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from c3f.algorithms import DCG, DCGConfig
+from c3f.algorithms import ALGORITHMS, DCG, DCGConfig, make_algorithm
 from c3f.checkpoint import read_checkpoint
 from c3f.envs import make_task
 from c3f.meta import RunResult, SubTaskTrainer, TrainerConfig, episode_seed
-from c3f.meta.training import load_replay_state, replay_buffer, replay_state, trim_padding
+from c3f.meta.training import (
+    load_replay_state,
+    make_target_updater,
+    replay_buffer,
+    replay_state,
+    trim_padding,
+)
 from c3f.modules import CoordinationGraph, DCGValueNetwork
 from c3f.objectives import DCGLoss
 from c3f.testing import RecordingDCG, padded_episodes, params_equal
@@ -414,6 +420,9 @@ def test_trim_padding_cuts_a_batch_after_the_last_step_any_episode_fills():
     assert trim_padding(unmasked) is unmasked
     with pytest.raises(ValueError, match="expected episodes"):
         trim_padding(td[:, 0])
+    sliced = td.clone()
+    sliced["next", "done"][0, 2] = False  # a slice of an episode: its n-step targets read on
+    assert trim_padding(sliced) is sliced
 
 
 def test_the_dcg_loss_of_a_cut_batch_is_the_uncut_batchs():
@@ -427,6 +436,39 @@ def test_the_dcg_loss_of_a_cut_batch_is_the_uncut_batchs():
         torch.testing.assert_close(outs[1][key], outs[0][key], rtol=1e-6, atol=1e-7)
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_every_algorithms_loss_of_a_cut_batch_is_the_uncut_batchs(name):
+    """On the replay of a real (tiny) run of 4- and 6-step tasks: a batch of the 4-step episodes,
+    stored padded to 6 steps, gives the same loss, statistics and gradients when cut to 4 (the
+    trainer's batches), for each algorithm's own loss (RODE's role intervals, QTRAN's terms, ...)."""
+    torch.manual_seed(0)
+    tasks = [_nav(4, "I"), _nav(6, "II")]
+    algorithm = make_algorithm(name, hidden_size=8, eps_anneal_steps=50)
+    result = SubTaskTrainer(tasks, algorithm, _config(buffer_episodes=8), episodes=8, seed=0).run()
+    parts = algorithm.build(tasks[1].make_env())
+    parts.params.data.update_(result.params)
+    if getattr(parts.loss, "delay_value", False):
+        make_target_updater(parts.loss, _config())
+    # in float64, so that what remains of the comparison is the cut, not float32 rounding
+    # (gradients of 1e4 differ by 1e-3 in float32 between two batch shapes)
+    parts.loss.double()
+    stored = result.replay_buffer[:].apply(lambda x: x.double() if x.is_floating_point() else x)
+    batch = stored[stored["collector", "mask"].sum(-1) == 4]
+    assert batch.batch_size == (4, 6) and trim_padding(batch).batch_size == (4, 4)
+    params = [p for p in parts.loss.parameters() if p.requires_grad]
+    outs, grads = [], []
+    for td in (batch, trim_padding(batch)):
+        out = parts.loss(td)
+        outs.append(out.detach())
+        grads.append(torch.autograd.grad(out["loss"], params, allow_unused=True))
+    for key in sorted(outs[0].keys()):  # (a TensorDict iterates over its batch dims)
+        torch.testing.assert_close(outs[1][key], outs[0][key], msg=key)
+    for a, b in zip(*grads, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b)
 
 
 def test_a_run_learns_from_batches_cut_after_their_longest_episode():
@@ -466,7 +508,7 @@ _SCRIPT = textwrap.dedent(
     import torch
     torch.set_num_threads(1)
     from c3f.envs import make_task
-    from c3f.algorithms import DCG, DCGConfig
+    from c3f.algorithms import ALGORITHMS, DCG, DCGConfig, make_algorithm
     from c3f.meta import SubTaskTrainer, TrainerConfig
     path, out, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
     task = make_task("navigation", "I")

@@ -412,3 +412,61 @@ def test_the_bootstrap_is_solved_at_the_real_steps_alone_and_gives_the_whole_bat
     named = dict(zip((".".join(k) for k in loss.value_network_params.keys(True, True)), got, strict=True))
     for (name, _), g in zip(net.named_parameters(), want, strict=True):
         torch.testing.assert_close(named[name], g, rtol=1e-4, atol=1e-6)
+
+
+def _whole_batch_bootstrap(self, inputs, batch, mask, done):
+    """``DCGLoss._bootstrap_value`` without the selection of real steps (the oracle)."""
+    from c3f.objectives.dcg import dcg_bootstrap_value
+
+    return dcg_bootstrap_value(*inputs[:4], self.graph, *inputs[4:], **self.max_plus_kwargs)
+
+
+def _loss_and_grads(loss, td):
+    out = loss(td)
+    return out, torch.autograd.grad(out["loss"], list(loss.value_network_params.values(True, True)))
+
+
+def test_the_real_steps_bootstrap_keeps_the_edge_mask_and_the_state_value(monkeypatch):
+    """DCG-S on a dynamic graph: the rows solved carry their own active edges and state values."""
+    from c3f.testing import padded_episodes
+
+    torch.manual_seed(0)
+    td = padded_episodes(LENGTHS, STORED, n_agents=N, n_actions=A, observation_size=F, seed=3)
+    g = torch.Generator().manual_seed(4)
+    for key in ("state", ("next", "state")):
+        td[key] = torch.randn(*td.shape, S, generator=g)
+    adjacency = torch.rand(*td.shape, N, N, generator=g) < 0.5
+    td["agents", "adjacency"] = adjacency | adjacency.transpose(-1, -2)
+    td["next", "agents", "adjacency"] = td["agents", "adjacency"].roll(1, 1)
+    loss = _loss(_net(state_size=S), use_edge_mask=True)
+    loss.make_value_estimator("nstep", gamma=0.9, n_steps=3)
+    with torch.no_grad():
+        for p in loss.target_value_network_params.values(True, True):
+            p.add_(0.3 * torch.randn_like(p))
+    states = _spy_on_max_plus_states(monkeypatch)
+    out, grads = _loss_and_grads(loss, td)
+    assert states == [sum(LENGTHS)]
+    monkeypatch.setattr(DCGLoss, "_bootstrap_value", _whole_batch_bootstrap)
+    expected, expected_grads = _loss_and_grads(loss, td)
+    assert states == [sum(LENGTHS), len(LENGTHS) * STORED]
+    for key in ("loss", "target_value", "td_error_abs"):
+        torch.testing.assert_close(out[key], expected[key], rtol=1e-6, atol=1e-7)
+    for a, b in zip(grads, expected_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_padding_after_a_step_that_is_not_done_solves_the_whole_batch(monkeypatch):
+    """A slice of an episode (a real step before padding that is not done): an n-step target reads
+    on into the padding, so the bootstrap is the whole batch's, as before."""
+    from c3f.testing import padded_episodes
+
+    td = padded_episodes(LENGTHS, STORED, n_agents=N, n_actions=A, observation_size=F)
+    td["next", "done"][1, LENGTHS[1] - 1] = False  # episode 1 continues beyond its last stored step
+    td["next", "truncated"][1, LENGTHS[1] - 1] = False
+    loss = _loss()
+    loss.make_value_estimator("nstep", gamma=0.9, n_steps=3)
+    states = _spy_on_max_plus_states(monkeypatch)
+    out = loss(td)
+    monkeypatch.setattr(DCGLoss, "_bootstrap_value", _whole_batch_bootstrap)
+    assert states == [len(LENGTHS) * STORED]
+    torch.testing.assert_close(out["loss"], loss(td)["loss"], rtol=0, atol=0)
