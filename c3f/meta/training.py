@@ -53,6 +53,7 @@ from c3f.algorithms.common import Algorithm, Components
 from c3f.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from c3f.envs.conventions import env_sizes
 from c3f.envs.conventions import episode_limit as find_episode_limit
+from c3f.objectives.common import padding_follows_episode_ends
 from c3f.stopping import StopRequested, requested_signal, stop_requested
 
 __all__ = [
@@ -384,8 +385,7 @@ def trim_padding(batch: TensorDictBase) -> TensorDictBase:
         raise ValueError(f"the batch has batch size {tuple(batch.shape)}; expected episodes [*B, T]")
     stored = batch.shape[-1]
     real = mask.reshape(*batch.shape, -1).any(-1)
-    ends = real[..., :-1] & ~real[..., 1:]  # a real step followed by padding
-    if bool((ends & ~done.reshape(*batch.shape, -1).any(-1)[..., :-1]).any()):
+    if not padding_follows_episode_ends(real, done.reshape(*batch.shape, -1).any(-1)):
         return batch
     filled = real.reshape(-1, stored).any(0).nonzero()
     steps = int(filled.max()) + 1 if filled.numel() else 1

@@ -172,6 +172,22 @@ def _unmask_padding(action_mask: torch.Tensor | None, mask: torch.Tensor | None)
     return action_mask | ~mask[..., None, None]
 
 
+def padding_follows_episode_ends(real: torch.Tensor, done: torch.Tensor) -> bool:
+    """Whether every real step of ``real`` (bool ``[*B, T]``, time last) that padding follows is
+    ``done`` (bool ``[*B, T]``): then no value estimator reads from a real step into the padding
+    (each stops at ``done``), as in whole padded episodes; a slice of an episode is not.
+
+    Examples:
+        >>> real = torch.tensor([[True, True, False]])
+        >>> padding_follows_episode_ends(real, torch.tensor([[False, True, False]]))
+        True
+        >>> padding_follows_episode_ends(real, torch.tensor([[False, False, False]]))
+        False
+    """
+    ends = real[..., :-1] & ~real[..., 1:]  # a real step followed by padding
+    return not bool((ends & ~done[..., :-1]).any())
+
+
 class Bootstrap(NamedTuple):
     """The parts of a TD target at ``t + 1`` (:meth:`EpisodeTDLoss._bootstrap`)."""
 

@@ -27,6 +27,7 @@ from c3f.objectives.common import (
     _unmask_padding,
     masked_td_loss,
     n_step_target,
+    padding_follows_episode_ends,
     td_summary,
 )
 
@@ -350,8 +351,7 @@ class DCGLoss(EpisodeTDLoss):
         rows = None
         if mask is not None and values_checkable():  # under vmap no data-dependent selection
             real = _step_shaped("mask", mask, batch)
-            ends = real[..., :-1] & ~real[..., 1:]  # a real step followed by padding
-            if not bool(real.all()) and not bool((ends & ~_step_shaped("done", done, batch)[..., :-1]).any()):
+            if not bool(real.all()) and padding_follows_episode_ends(real, _step_shaped("done", done, batch)):
                 rows = real.reshape(-1).nonzero().squeeze(-1)
         if rows is None:
             return dcg_bootstrap_value(*inputs[:4], self.graph, *inputs[4:], **self.max_plus_kwargs)
