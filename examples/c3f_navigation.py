@@ -735,20 +735,31 @@ def main(argv: list[str] | None = None) -> None:
         f"methods {labels}, seeds {seeds}: {len(jobs)} job(s), {cfg.jobs} at a time ({cfg.backend} backend)"
     )
     start = time.perf_counter()
-    # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes.
+    # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes. A stop
+    # asked for once the runs have ended waits for the outputs (a table or a figure cut off halfway
+    # is no clean stop): they take seconds, and the same command would only write them again.
     try:
         with stop_on_signals():
             run = run_jobs_on_ray if cfg.backend == "ray" else run_jobs_locally
             results = merge_jobs(run(cfg, jobs))
+            write_outputs(cfg, results, len(jobs), time.perf_counter() - start)
     except (StopRequested, BrokenProcessPool) as stop:
         if not isinstance(stop, StopRequested) and not stop_requested():
             raise  # a worker died on its own
         print(f"stopped cleanly: {stop}; the same command resumes from the checkpoints", file=sys.stderr)
         raise SystemExit(128 + (requested_signal() or signal.SIGINT)) from None
+    if stop_requested():
+        print("stopped cleanly: the runs had ended and the outputs are written", file=sys.stderr)
+        raise SystemExit(128 + (requested_signal() or signal.SIGINT))
+
+
+def write_outputs(cfg: Config, results: list[dict], n_jobs: int, seconds: float) -> None:
+    """The table (printed too) and the figures of the finished grid, under ``cfg.outdir``."""
+    outdir, sequences = Path(cfg.outdir), sequence_list(cfg)
     for result in results:
         final = {m: round(a["returns"][-1], 2) for m, a in result["methods"].items()}
         print(f"sequence {result['sequence']} seed {result['seed']}: last meta-test training returns {final}")
-    print(f"{len(jobs)} job(s) in {time.perf_counter() - start:.1f} s")
+    print(f"{n_jobs} job(s) in {seconds:.1f} s")
     header, rows = make_table(cfg, results)
     text = write_table(cfg, header, rows, outdir)
     for k in sequences:

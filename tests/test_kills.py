@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from c3f.algorithms import DCG, DCGConfig
 from c3f.checkpoint import read_checkpoint
@@ -91,6 +92,35 @@ def test_signals_request_a_stop_and_a_second_one_interrupts_at_once():
         assert {s: signal.getsignal(s) for s in before} == before
     finally:
         signal.signal(signal.SIGINT, outer)
+
+
+def test_a_stop_asked_for_while_the_outputs_are_written_waits_for_them(tmp_path, monkeypatch):
+    """The runs have ended when SIGTERM arrives (the race a signal at a random point can hit): the
+    table and the figures are still written whole, and the exit says it was stopped."""
+    from recipe_modules import load_recipe
+
+    recipe = load_recipe("c3f_navigation")
+    write_table = recipe.write_table
+
+    def signalled_write_table(*args, **kwargs):
+        signal.raise_signal(signal.SIGTERM)
+        return write_table(*args, **kwargs)
+
+    def outside_the_recipes_handler(signum, frame):
+        raise AssertionError("SIGTERM reached the handler from before the recipe's stop block")
+
+    monkeypatch.setattr(recipe, "write_table", signalled_write_table)
+    threads, before = torch.get_num_threads(), signal.signal(signal.SIGTERM, outside_the_recipes_handler)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            recipe.main([*SMALL, "--outdir", str(tmp_path)])
+    finally:
+        torch.set_num_threads(threads)
+        signal.signal(signal.SIGTERM, before)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    assert _table(tmp_path)[1][:2] == ["1", "C3F"]
+    for name in ("learning_curve_seq1.png", "trajectories_seq1.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
 
 
 # -- the recipe in subprocesses ---------------------------------------------------------------------
