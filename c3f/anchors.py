@@ -67,6 +67,7 @@ from torchrl.objectives.multiagent import QMixerLoss
 
 from c3f._checks import check, check_fields, is_int, is_real
 from c3f.envs.conventions import env_sizes, episode_limit
+from c3f.stopping import StopRequested, requested_signal, stop_requested
 
 __all__ = [
     "AnchorParts",
@@ -534,6 +535,12 @@ def train_anchor(
             )
             if (eval_every_frames is not None and frames % eval_every_frames == 0) or frames == total_frames:
                 run_eval()
+            if stop_requested() and frames < total_frames:
+                raise StopRequested(
+                    f"stopped the anchor after {frames} of {total_frames} frames; it keeps no "
+                    "checkpoint, so the same command trains it again",
+                    requested_signal(),
+                )
     finally:
         collector.shutdown()
     return AnchorResult(evaluations, metrics, parts.qnet, parts, time.perf_counter() - t0)

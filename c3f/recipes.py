@@ -32,6 +32,7 @@ from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from c3f._checks import FIELD_KINDS
+from c3f.grid import BACKENDS
 
 C = TypeVar("C")
 
@@ -131,6 +132,16 @@ def require_multiples(parser: argparse.ArgumentParser, cfg: Any, of: str, *names
             parser.error(
                 f"{flag(name)} {getattr(cfg, name)}; expected a multiple of {flag(of)} {getattr(cfg, of)}"
             )
+
+
+def require_grid_flags(parser: argparse.ArgumentParser, cfg: Any) -> None:
+    """``parser.error`` for bad ``--jobs``, ``--backend`` and ``--address`` flags (the fields
+    ``jobs``, ``backend`` and ``address`` of :func:`c3f.grid.run_grid`)."""
+    require(parser, cfg, "positive_int", "jobs")
+    if cfg.backend not in BACKENDS:
+        parser.error(f"--backend {cfg.backend!r}; expected one of {list(BACKENDS)}")
+    if cfg.address and cfg.backend != "ray":
+        parser.error(f"--address {cfg.address!r} is for --backend ray; expected --backend ray with it")
 
 
 #: Settings the recipes gained after runs had been made, with the value those runs had: they

@@ -74,13 +74,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import multiprocessing
-import signal
-import socket
-import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,12 +94,18 @@ from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.navigation.plotting import plot_rollout  # noqa: E402
 from c3f.envs.navigation.policies import reference_returns  # noqa: E402
 from c3f.evaluation import bootstrap_ci, iqm, normalised_score  # noqa: E402
+from c3f.grid import exit_cleanly_on_stop, run_grid  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, PopulationMetaLearner, TrainerConfig  # noqa: E402
 from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import navigation_q_learning_settings, navigation_trainer_config  # noqa: E402
 from c3f.protocols import Method, ProtocolResult  # noqa: E402
-from c3f.recipes import parse_recipe_config, require, require_multiples, settings_digest  # noqa: E402
-from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested  # noqa: E402
+from c3f.recipes import (  # noqa: E402
+    parse_recipe_config,
+    require,
+    require_grid_flags,
+    require_multiples,
+    settings_digest,
+)
 
 #: Every method by its label (the table's rows, the figures' legends).
 METHODS: dict[str, Method] = {
@@ -124,10 +124,6 @@ METHODS: dict[str, Method] = {
     "IQL-transfer": Method("iql", "transfer"),
     "C3F-QMIX": Method("qmix", "c3f", "maml"),
 }
-#: Where the grid's jobs run (``--backend``).
-BACKENDS = ("local", "ray")
-#: Ray retries a task whose worker died this often (each retry resumes from the checkpoints).
-RAY_RETRIES = 3
 #: ``--methods table1``: the paper's Table I arms.
 TABLE1 = ("C3F", "QMIX-transfer", "QTRAN-transfer", "DCG-transfer", "UPDeT-transfer")
 
@@ -230,7 +226,6 @@ def parse_config(argv: list[str] | None = None) -> Config:
         parser,
         cfg,
         "positive_int",
-        "jobs",
         "population",
         "workers",
         "threads",
@@ -270,10 +265,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
             f"{flag} is for one MetaLearner per seed; expected --population 1 with it (a population "
             "trains its members together in one process and logs CSV per member)"
         )
-    if cfg.backend not in BACKENDS:
-        parser.error(f"--backend {cfg.backend!r}; expected one of {list(BACKENDS)}")
-    if cfg.address and cfg.backend != "ray":
-        parser.error(f"--address {cfg.address!r} is for --backend ray; expected --backend ray with it")
+    require_grid_flags(parser, cfg)
     require(parser, cfg, "unit_interval", "fine_tune_eps_start")
     # MAML and FOMAML draw support + query batches of distinct episodes from each run's replay
     gradient_modes = [m for m in method_list(cfg) if m in METHODS and METHODS[m].mode in ("maml", "fomaml")]
@@ -432,13 +424,6 @@ def grid(cfg: Config) -> list[tuple[int, str, tuple[int, ...]]]:
     return [(k, a, p) for k in sequence_list(cfg) for p in populations for a in algorithms]
 
 
-def run_job_in_worker(cfg: Config, sequence: int, algorithm: str, seeds: tuple[int, ...]) -> list[dict]:
-    """:func:`run_job` in a worker process, which handles the stop signals on its own."""
-    quiet_third_party_logs()
-    with stop_on_signals(forward_to_children=False):
-        return run_job(cfg, sequence, algorithm, seeds)
-
-
 def run_job(cfg: Config, sequence: int, algorithm: str, seeds: tuple[int, ...]) -> list[dict]:
     """Every method of ``cfg`` that trains ``algorithm``, for one sequence and population of seeds
     (a population of one: a MetaLearner): per seed, ``{"sequence", "seed", "algorithm",
@@ -489,64 +474,6 @@ def merge_jobs(jobs: list[list[dict]]) -> list[dict]:
         )
         out["methods"].update(job["methods"])
     return list(merged.values())
-
-
-def run_jobs_locally(cfg: Config, jobs: list[tuple[int, str, tuple[int, ...]]]) -> list[list[dict]]:
-    if cfg.jobs == 1:
-        return [run_job(cfg, *job) for job in jobs]
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=cfg.jobs, mp_context=context) as pool:
-        return list(pool.map(run_job_in_worker, [cfg] * len(jobs), *zip(*jobs, strict=True)))
-
-
-def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
-    """Raises SystemExit naming ``--address`` unless something answers there (before Ray is started,
-    so nothing is lost). "auto" is left to Ray, which looks for a cluster on this machine."""
-    if address == "auto":
-        return
-    host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        raise SystemExit(
-            f"--address {address!r}; expected host:port (e.g. 10.0.0.5:6379), ray://host:port or auto"
-        )
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
-    except OSError as error:
-        raise SystemExit(
-            f"--address {address!r}: no Ray cluster answers there ({error}); start one with "
-            "`ray start --head --port=6379`, or leave --address out for a local Ray"
-        ) from None
-
-
-def run_jobs_on_ray(cfg: Config, jobs: list[tuple[int, str, tuple[int, ...]]]) -> list[list[dict]]:
-    """Every job as a Ray task (one CPU each). A task whose worker dies is retried by Ray and resumes
-    from the job's checkpoints; a stop signal cancels the tasks, which leave their last checkpoint."""
-    try:
-        import ray
-    except ImportError:
-        raise SystemExit("--backend ray needs Ray: pip install 'c3f[ray]'") from None
-    if cfg.address:
-        check_ray_address(cfg.address)
-        ray.init(address=cfg.address, log_to_driver=True)
-    else:
-        ray.init(num_cpus=cfg.jobs, include_dashboard=False, object_store_memory=256 * 2**20)
-    # ray.init installs its own SIGTERM handler (it aborts the driver): ours again, over it.
-    try:
-        with stop_on_signals(forward_to_children=False):
-            task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
-            pending = [task.remote(cfg, *job) for job in jobs]
-            refs = list(pending)
-            while pending:
-                _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
-                if stop_requested():
-                    for ref in pending:
-                        ray.cancel(ref)
-                    raise StopRequested(
-                        "stopped the Ray tasks; each keeps its last checkpoint", requested_signal()
-                    )
-            return ray.get(refs)
-    finally:
-        ray.shutdown()
 
 
 def normalised(result: dict, method: str) -> np.ndarray:
@@ -735,22 +662,13 @@ def main(argv: list[str] | None = None) -> None:
         f"methods {labels}, seeds {seeds}: {len(jobs)} job(s), {cfg.jobs} at a time ({cfg.backend} backend)"
     )
     start = time.perf_counter()
-    # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes. A stop
-    # asked for once the runs have ended waits for the outputs (a table or a figure cut off halfway
-    # is no clean stop): they take seconds, and the same command would only write them again.
-    try:
-        with stop_on_signals():
-            run = run_jobs_on_ray if cfg.backend == "ray" else run_jobs_locally
-            results = merge_jobs(run(cfg, jobs))
-            write_outputs(cfg, results, len(jobs), time.perf_counter() - start)
-    except (StopRequested, BrokenProcessPool) as stop:
-        if not isinstance(stop, StopRequested) and not stop_requested():
-            raise  # a worker died on its own
-        print(f"stopped cleanly: {stop}; the same command resumes from the checkpoints", file=sys.stderr)
-        raise SystemExit(128 + (requested_signal() or signal.SIGINT)) from None
-    if stop_requested():
-        print("stopped cleanly: the runs had ended and the outputs are written", file=sys.stderr)
-        raise SystemExit(128 + (requested_signal() or signal.SIGINT))
+    # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes.
+    with exit_cleanly_on_stop():
+        args = [(cfg, *job) for job in jobs]
+        results = merge_jobs(
+            run_grid(run_job, args, processes=cfg.jobs, backend=cfg.backend, address=cfg.address)
+        )
+        write_outputs(cfg, results, len(jobs), time.perf_counter() - start)
 
 
 def write_outputs(cfg: Config, results: list[dict], n_jobs: int, seconds: float) -> None:

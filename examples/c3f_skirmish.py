@@ -67,7 +67,14 @@ nine sequences and five methods on 2 cores. Flags given besides ``--paper`` over
 Run:
     python examples/c3f_skirmish.py [--sequences symmetric:2s3z_vs_2s3z] [--methods C3F,DCG,QMIX,DICG]
         [--seeds 0,1] [--paper] [--meta-train-episodes 16] [--meta-test-episodes 16] [--eval-every 8]
-        [--no-anchor] [--anchor-frames 1600] [--outdir runs/c3f_skirmish] [--threads 1]
+        [--no-anchor] [--anchor-frames 1600] [--outdir runs/c3f_skirmish] [--threads 1] [--jobs 1]
+        [--backend local|ray] [--address host:port]
+
+``--jobs 2`` runs two grid jobs at a time (``c3f.grid``: one per sequence, seed and method; C3F
+and C3F-mean share their meta-training runs, so they are one job; the anchor of a sequence and seed
+is one more), ``--backend ray`` runs them as Ray tasks (on a local Ray of ``--jobs`` CPUs, or on
+the cluster at ``--address``); the outputs are the one-process run's. SIGTERM / Ctrl-C stops every
+run at its next poll with a checkpoint (exit 143 / 130); the same command resumes.
 """
 
 from __future__ import annotations
@@ -95,11 +102,18 @@ from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.skirmish.policies import scripted_references  # noqa: E402
 from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
 from c3f.evaluation import bootstrap_ci  # noqa: E402
+from c3f.grid import exit_cleanly_on_stop, run_grid  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
-from c3f.recipes import parse_recipe_config, require, require_multiples, settings_digest  # noqa: E402
+from c3f.recipes import (  # noqa: E402
+    parse_recipe_config,
+    require,
+    require_grid_flags,
+    require_multiples,
+    settings_digest,
+)
 
 #: The methods by label: Fig. 6's and C3F's ablation without a meta-update. RODE clusters its
 #: roles after 50,000 env steps of a run (its default, RODE's): before, it acts on equal action
@@ -183,7 +197,14 @@ class Config:
     checkpoint_every: int = 0
     bootstrap_resamples: int = 10_000
     outdir: str = "runs/c3f_skirmish"
-    threads: int = 1  # torch intra-op threads
+    threads: int = 1  # torch intra-op threads per process
+    # grid jobs (one per sequence, seed and method, C3F and C3F-mean together) run in this many
+    # processes at once; a job is one core's work (--threads 1)
+    jobs: int = 1
+    backend: str = "local"  # "local": processes on this machine; "ray": Ray tasks (pip install 'c3f[ray]')
+    address: str = (
+        ""  # --backend ray: the cluster to join ("host:port", "auto"); empty: a local Ray of --jobs CPUs
+    )
     paper: bool = False  # the paper-scale configuration (PAPER below)
 
 
@@ -255,6 +276,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
         "bootstrap_resamples",
         "threads",
     )
+    require_grid_flags(parser, cfg)
     if cfg.episode_limit < 0:
         parser.error(f"--episode-limit {cfg.episode_limit}; expected an int >= 0 (0: the settings' own)")
     if cfg.checkpoint_every < 0:
@@ -335,6 +357,9 @@ NOT_TRAINING_SETTINGS = (
     "seeds",
     "outdir",
     "threads",
+    "jobs",
+    "backend",
+    "address",
     "checkpoint_every",
     "bootstrap_resamples",
     "paper",
@@ -653,31 +678,70 @@ def plot_fig6(cfg: Config, runs: dict, refs: dict, path: Path) -> None:
     fig.savefig(path)
 
 
+def grid(cfg: Config) -> list[tuple[str, int, tuple[str, ...]]]:
+    """The recipe's jobs ``(sequence, seed, labels)``: one per sequence, seed and (algorithm,
+    protocol) of the methods (the methods of one share its runs: C3F and C3F-mean the meta-training
+    runs, so they are one job; the others write files of their own), and one per sequence and seed
+    for the anchor."""
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for label in method_list(cfg):
+        groups.setdefault((METHODS[label].algorithm, METHODS[label].protocol), []).append(label)
+    if cfg.anchor:
+        groups[(ANCHOR,)] = [ANCHOR]
+    return [
+        (sequence, seed, tuple(labels))
+        for sequence in sequence_list(cfg)
+        for seed in seed_list(cfg)
+        for labels in groups.values()
+    ]
+
+
+def run_job(cfg: Config, sequence: str, seed: int, labels: tuple[str, ...]) -> dict[str, dict]:
+    """One grid job: ``{label: result}`` of :func:`run_method` (or :func:`run_anchor`)."""
+    torch.set_num_threads(cfg.threads)
+    out = {}
+    for label in labels:
+        out[label] = (
+            run_anchor(cfg, sequence, seed) if label == ANCHOR else run_method(cfg, sequence, seed, label)
+        )
+        print(
+            f"{sequence} {label} seed {seed}: final win rate {out[label]['evals'][-1]['win']:.2f}", flush=True
+        )
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     quiet_third_party_logs()
     cfg = parse_config(argv)
     torch.set_num_threads(cfg.threads)
     outdir = Path(cfg.outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    runs, refs = {}, {}
-    for sequence in sequence_list(cfg):
-        refs[sequence] = references(cfg, sequence)
-        for seed in seed_list(cfg):
-            for label in method_list(cfg):
-                runs[(sequence, label, seed)] = run_method(cfg, sequence, seed, label)
-                print(
-                    f"{sequence} {label} seed {seed}: final win rate {runs[(sequence, label, seed)]['evals'][-1]['win']:.2f}",
-                    flush=True,
-                )
-            if cfg.anchor:
-                runs[(sequence, ANCHOR, seed)] = run_anchor(cfg, sequence, seed)
-                print(
-                    f"{sequence} {ANCHOR} seed {seed}: final win rate {runs[(sequence, ANCHOR, seed)]['evals'][-1]['win']:.2f}",
-                    flush=True,
-                )
-    write_csv(cfg, runs, outdir)
-    plot_fig6(cfg, runs, refs, outdir / "fig6.png")
-    print(write_table(cfg, runs, refs, outdir))
+    refs = {sequence: references(cfg, sequence) for sequence in sequence_list(cfg)}
+    jobs = grid(cfg)
+    # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes.
+    with exit_cleanly_on_stop():
+        results = run_grid(
+            run_job,
+            [(cfg, *job) for job in jobs],
+            processes=cfg.jobs,
+            backend=cfg.backend,
+            address=cfg.address,
+        )
+        done = {
+            (sequence, label, seed): result[label]
+            for (sequence, seed, _), result in zip(jobs, results, strict=True)
+            for label in result
+        }
+        # the outputs list the runs in the order of the flags, whatever order the jobs ran in
+        runs = {
+            (sequence, label, seed): done[(sequence, label, seed)]
+            for sequence in sequence_list(cfg)
+            for seed in seed_list(cfg)
+            for label in [*method_list(cfg), *([ANCHOR] if cfg.anchor else [])]
+        }
+        write_csv(cfg, runs, outdir)
+        plot_fig6(cfg, runs, refs, outdir / "fig6.png")
+        print(write_table(cfg, runs, refs, outdir))
 
 
 if __name__ == "__main__":

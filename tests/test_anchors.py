@@ -415,3 +415,21 @@ def test_greedy_outcomes_match_battles_played_one_at_a_time():
     assert greedy_return(policy, task, worlds=worlds, seed=seed) == pytest.approx(
         sum(got["return"]) / worlds, rel=1e-6
     )
+
+
+def test_a_requested_stop_ends_the_anchor_after_its_poll():
+    from c3f.stopping import StopRequested, clear_stop, request_stop
+
+    polls = []
+
+    def evaluate(policy):  # at frame 0: the stop is asked for before the first poll
+        polls.append(len(polls))
+        request_stop()
+        return 0.0
+
+    try:
+        with pytest.raises(StopRequested, match="stopped the anchor after 20 of 60 frames"):
+            _train(evaluate=evaluate)
+    finally:
+        clear_stop()
+    assert polls == [0, 1]  # the first poll ran to its end (and its evaluation at 20 frames)

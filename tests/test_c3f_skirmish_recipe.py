@@ -5,8 +5,10 @@ import csv
 import dataclasses
 import hashlib
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,16 +26,28 @@ TINY = [
 ]
 
 
-def test_tiny_run_writes_the_figure_the_table_and_resumes(tmp_path):
-    args = [*TINY, "--methods", "C3F,QMIX", "--outdir", str(tmp_path)]
-    run = subprocess.run(
+def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
         [sys.executable, str(ROOT / "examples" / "c3f_skirmish.py"), *args],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=timeout,
         cwd=ROOT,
     )
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """The tiny run in one process: its arguments, and its outdir (the evaluations of every job)."""
+    outdir = tmp_path_factory.mktemp("tiny")
+    args = [*TINY, "--methods", "C3F,QMIX", "--outdir", str(outdir)]
+    run = _run(*args)
     assert run.returncode == 0, run.stderr[-3000:]
+    return args, outdir
+
+
+def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run):
+    args, tmp_path = tiny_run
     with open(tmp_path / "fig6.csv") as f:
         rows = list(csv.DictReader(f))
     # two methods at fine-tuning battles 0, 2, 4, and the anchor at frames 0 and 800
@@ -69,16 +83,34 @@ def test_tiny_run_writes_the_figure_the_table_and_resumes(tmp_path):
     assert {**saved["evals"][-1], **again} == saved["evals"][-1]
 
     # a rerun reads every finished job back: nothing trains, the same table comes out
-    rerun = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "c3f_skirmish.py"), *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-    )
+    rerun = _run(*args, timeout=120)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert "transfer" not in rerun.stderr  # no progress bar: no training phase ran
     assert (tmp_path / "table.md").read_text() == table
+
+
+def _outputs(outdir: Path) -> tuple[str, str]:
+    return (outdir / "fig6.csv").read_text(), (outdir / "table.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ("--jobs", "2"),
+        pytest.param(("--jobs", "2", "--backend", "ray"), marks=pytest.mark.slow, id="ray"),
+    ],
+    ids=lambda f: " ".join(f),
+)
+def test_jobs_in_worker_processes_give_the_one_process_outputs(tiny_run, tmp_path, flags):
+    """C3F, QMIX and the anchor as three jobs (two at a time): each job seeds itself, so the
+    figure's data and the table are those of the run in one process."""
+    if "ray" in flags:
+        pytest.importorskip("ray")
+    args, single = tiny_run
+    args = [*args[:-1], str(tmp_path), *flags]
+    run = _run(*args)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert _outputs(tmp_path) == _outputs(single)
 
 
 def _arm(final_win: float, untrained_win: float = 0.0) -> dict:
@@ -170,6 +202,9 @@ def test_the_comparison_is_written_only_when_every_method_learned(tmp_path):
         (["--fine-tune-eps-start", "1.5"], "--fine-tune-eps-start 1.5; expected a float in [0, 1]"),
         (["--meta-targets", "target"], "--meta-targets 'target'; expected one of ['self', 'sub-task']"),
         (["--meta-updates", "0"], "--meta-updates 0"),
+        (["--jobs", "0"], "--jobs 0; expected an int >= 1"),
+        (["--backend", "slurm"], "--backend 'slurm'; expected one of ['local', 'ray']"),
+        (["--address", "10.0.0.5:6379"], "--address '10.0.0.5:6379' is for --backend ray"),
         (
             ["--methods", "none", "--no-anchor"],
             "expected sequences, seeds and at least one method or the anchor",
@@ -247,3 +282,27 @@ def test_runs_checkpoint_at_every_evaluation_unless_told_otherwise():
     assert recipe.make_learner(default, recipe.EASIEST, 0, "dcg").checkpoint_every == 16
     assert recipe.make_learner(told, recipe.EASIEST, 0, "dcg").checkpoint_every == 2
     assert recipe.run_dir(default) == recipe.run_dir(told)
+
+
+def test_sigterm_stops_cleanly_and_the_rerun_gives_the_uninterrupted_outputs(tiny_run, tmp_path):
+    args, single = tiny_run
+    args = [*args[:-1], str(tmp_path)]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "examples" / "c3f_skirmish.py"), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    deadline = time.monotonic() + 120
+    while not any((tmp_path / "runs").rglob("checkpoints/*.pt")):  # past the imports and a poll
+        assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint while it ran"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+    assert "stopped cleanly" in err and "Traceback" not in err
+    assert not (tmp_path / "fig6.csv").exists()
+    rerun = _run(*args)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert _outputs(tmp_path) == _outputs(single)

@@ -1,0 +1,165 @@
+"""Where a recipe's grid of jobs runs: in this process, in a pool of local processes, or as Ray tasks.
+
+A recipe's grid is a list of independent jobs (e.g. one per sequence, algorithm and seed), each of
+which checkpoints under the run directory and, run again, resumes from there (or reads its
+finished result back). :func:`run_grid` runs them and returns their results in the grid's order,
+whatever ran where; so the table a recipe writes from them does not depend on the backend.
+
+* ``backend="local"``: one job after the other in this process (``processes=1``), or ``processes``
+  spawned worker processes at a time;
+* ``backend="ray"``: one Ray task per job (one CPU each), on an embedded local Ray of
+  ``processes`` CPUs or on the cluster at ``address``. Ray retries a task whose worker or node died
+  (:data:`RAY_RETRIES` times), and the retry resumes from the job's checkpoints: the nodes must
+  share the run directory's file system.
+
+A stop signal (SIGTERM / SIGINT, see :mod:`c3f.stopping`) reaches every job: each stops at its
+next checkpoint, and the same command resumes.
+
+Examples:
+    >>> run_grid(pow, [(2, 3), (3, 2)])
+    [8, 9]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import signal
+import socket
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, TypeVar
+
+from c3f.console import quiet_third_party_logs
+from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested
+
+__all__ = ["BACKENDS", "RAY_RETRIES", "check_ray_address", "exit_cleanly_on_stop", "run_grid"]
+
+T = TypeVar("T")
+
+#: Where a grid's jobs run (the recipes' ``--backend``).
+BACKENDS = ("local", "ray")
+#: Ray retries a task whose worker died this often (each retry resumes from the checkpoints).
+RAY_RETRIES = 3
+
+
+def run_grid(
+    job: Callable[..., T],
+    jobs: Sequence[tuple],
+    *,
+    processes: int = 1,
+    backend: str = "local",
+    address: str = "",
+) -> list[T]:
+    """``job(*args)`` for every ``args`` of ``jobs``; the results in the order of ``jobs``.
+
+    Args:
+        job: a module-level function (it is pickled by reference into worker processes, by value
+            into Ray tasks); it should checkpoint and resume, and handle a stop request
+            (:func:`c3f.stopping.stop_requested`) by raising :class:`~c3f.stopping.StopRequested`.
+        jobs: each job's positional arguments.
+        processes: local worker processes at a time, or the CPUs of the embedded local Ray.
+        backend: one of :data:`BACKENDS`.
+        address: ``backend="ray"``: the cluster to join (``host:port``, ``ray://host:port`` or
+            ``auto``); empty: start a local Ray.
+
+    Raises:
+        ValueError: a bad ``processes``, ``backend`` or an ``address`` without Ray.
+        SystemExit: ``address`` does not answer (:func:`check_ray_address`; nothing has run), or
+            Ray is not installed.
+        StopRequested: a stop signal arrived; every job stopped at a checkpoint.
+    """
+    if not isinstance(processes, int) or isinstance(processes, bool) or processes < 1:
+        raise ValueError(f"processes={processes!r}; expected an int >= 1")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r}; expected one of {list(BACKENDS)}")
+    if address and backend != "ray":
+        raise ValueError(f"address={address!r} is for backend='ray'; got backend={backend!r}")
+    jobs = [tuple(args) for args in jobs]
+    if backend == "ray":
+        return _run_on_ray(job, jobs, processes, address)
+    if processes == 1 or len(jobs) <= 1:
+        return [job(*args) for args in jobs]
+    context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and locks
+    with ProcessPoolExecutor(max_workers=min(processes, len(jobs)), mp_context=context) as pool:
+        return list(pool.map(run_job_in_worker, [job] * len(jobs), *zip(*jobs, strict=True)))
+
+
+def run_job_in_worker(job: Callable[..., T], *args: Any) -> T:
+    """``job(*args)`` in a worker process or Ray task, which handles the stop signals on its own.
+    (Ray titles a task's process after this name.)"""
+    quiet_third_party_logs()
+    with stop_on_signals(forward_to_children=False):
+        return job(*args)
+
+
+def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
+    """Raises SystemExit naming ``--address`` unless something answers there (before Ray is started,
+    so nothing is lost). "auto" is left to Ray, which looks for a cluster on this machine."""
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise SystemExit(
+            f"--address {address!r}; expected host:port (e.g. 10.0.0.5:6379), ray://host:port or auto"
+        )
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as error:
+        raise SystemExit(
+            f"--address {address!r}: no Ray cluster answers there ({error}); start one with "
+            "`ray start --head --port=6379`, or leave --address out for a local Ray"
+        ) from None
+
+
+def _run_on_ray(job: Callable[..., T], jobs: list[tuple], processes: int, address: str) -> list[T]:
+    """Every job as a Ray task (one CPU each). A task whose worker dies is retried by Ray and resumes
+    from the job's checkpoints; a stop signal cancels the tasks, which leave their last checkpoint."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("--backend ray needs Ray: pip install 'c3f[ray]'") from None
+    if address:
+        check_ray_address(address)
+        ray.init(address=address, log_to_driver=True)
+    else:
+        ray.init(num_cpus=processes, include_dashboard=False, object_store_memory=256 * 2**20)
+    # ray.init installs its own SIGTERM handler (it aborts the driver): ours again, over it.
+    try:
+        with stop_on_signals(forward_to_children=False):
+            task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
+            pending = [task.remote(job, *args) for args in jobs]
+            refs = list(pending)
+            while pending:
+                _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
+                if stop_requested():
+                    for ref in pending:
+                        ray.cancel(ref)
+                    raise StopRequested(
+                        "stopped the Ray tasks; each keeps its last checkpoint", requested_signal()
+                    )
+            return ray.get(refs)
+    finally:
+        ray.shutdown()
+
+
+@contextlib.contextmanager
+def exit_cleanly_on_stop() -> Iterator[None]:
+    """A recipe's ``main`` around its grid and outputs: within the block SIGTERM / SIGINT ask every
+    job to stop at its next checkpoint (:func:`c3f.stopping.stop_on_signals`); a stop ends the
+    process with exit code 128 + the signal and a line on stderr saying that the same command
+    resumes. A stop asked for once the jobs have ended lets the block finish (the outputs: a table
+    or a figure cut off halfway is no clean stop) and then exits the same way."""
+    try:
+        with stop_on_signals():
+            yield
+    except (StopRequested, BrokenProcessPool) as stop:
+        if not isinstance(stop, StopRequested) and not stop_requested():
+            raise  # a worker died on its own
+        print(f"stopped cleanly: {stop}; the same command resumes from the checkpoints", file=sys.stderr)
+        raise SystemExit(128 + (requested_signal() or signal.SIGINT)) from None
+    if stop_requested():
+        print("stopped cleanly: the runs had ended and the outputs are written", file=sys.stderr)
+        raise SystemExit(128 + (requested_signal() or signal.SIGINT))
