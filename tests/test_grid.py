@@ -92,5 +92,5 @@ def test_a_signal_after_the_jobs_lets_the_outputs_finish_then_exits(capsys):
 
 
 def test_an_error_that_is_no_stop_passes_through():
-    with pytest.raises(ZeroDivisionError), exit_cleanly_on_stop():
-        1 / 0
+    with pytest.raises(ValueError, match="no stop"), exit_cleanly_on_stop():
+        raise ValueError("no stop")
