@@ -146,7 +146,12 @@ def require_grid_flags(parser: argparse.ArgumentParser, cfg: Any) -> None:
 
 #: Settings the recipes gained after runs had been made, with the value those runs had: they
 #: enter a run folder's name (:func:`settings_digest`) only when set to another value.
-LATER_SETTINGS: dict[str, Any] = {"meta_updates": 1, "meta_targets": "self", "compile_max_plus": False}
+LATER_SETTINGS: dict[str, Any] = {
+    "meta_updates": 1,
+    "meta_targets": "self",
+    "compile_max_plus": False,
+    "compile_core": False,
+}
 
 
 def settings_digest(settings: Mapping[str, Any]) -> str:

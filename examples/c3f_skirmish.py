@@ -188,6 +188,10 @@ class Config:
     # DCG's TD target: its max-plus through torch.compile, 12-15 % less time per update on a 2-core
     # CPU after ~12 s of compilation per batch shape (docs/throughput.md); not bit-for-bit eager
     compile_max_plus: bool = False
+    # every battle of the methods and the anchor on the compiled core (SkirmishCore(compile=True):
+    # the same rules, positions to float rounding, so not bit-for-bit the eager battles); about
+    # 1 min of compilation per process (one graph per batch size: the poll's, the evaluation's)
+    compile_core: bool = False
     anchor: bool = True  # run the TorchRL anchor on every held-out setting
     anchor_frames: int = 1600  # the anchor's training frames (multiples of its 800-frame poll)
     anchor_eval_every_frames: int = 800
@@ -346,7 +350,13 @@ def seed_list(cfg: Config) -> list[int]:
 
 
 #: The settings the anchor's runs depend on (the rest are the methods').
-ANCHOR_SETTINGS = ("anchor_frames", "anchor_eval_every_frames", "eval_battles", "episode_limit")
+ANCHOR_SETTINGS = (
+    "anchor_frames",
+    "anchor_eval_every_frames",
+    "eval_battles",
+    "episode_limit",
+    "compile_core",
+)
 
 
 #: The settings that are not the methods' training settings: what is run (sequences, methods,
@@ -389,7 +399,7 @@ def _folder(sequence: str) -> str:
 
 def make_sequence(cfg: Config, sequence: str):
     """The task sequence, every setting's episode limit replaced if asked."""
-    seq = task_sequence("skirmish", sequence)
+    seq = task_sequence("skirmish", sequence, **({"compile_core": True} if cfg.compile_core else {}))
     return seq if cfg.episode_limit <= 0 else seq.replace_config(episode_limit=cfg.episode_limit)
 
 

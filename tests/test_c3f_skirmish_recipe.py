@@ -249,12 +249,13 @@ def test_the_methods_runs_and_the_anchors_are_kept_apart():
 
 
 def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise():
-    """A run made before --meta-updates, --meta-targets and --compile-max-plus existed had 1,
-    "self" and the eager max-plus: with those values its folder's hash is the one computed without
-    them; another value is another folder, and the learner (or its DCG algorithm) gets the value."""
+    """A run made before --meta-updates, --meta-targets, --compile-max-plus and --compile-core
+    existed had 1, "self", the eager max-plus and the eager core: with those values its folder's
+    hash is the one computed without them; another value is another folder, and the learner (or its
+    DCG algorithm) gets the value."""
     base = recipe.parse_config([])
     settings = dataclasses.asdict(base)
-    skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets", "compile_max_plus"}
+    skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets", "compile_max_plus", "compile_core"}
     before = hashlib.sha1(
         json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
     ).hexdigest()[:10]
@@ -272,6 +273,21 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
         assert not hasattr(
             recipe.make_method_algorithm(compiled, "qmix", fine_tune).config, "compile_max_plus"
         )
+
+
+def test_the_compiled_core_is_every_battles_and_has_run_folders_of_its_own():
+    base, compiled = recipe.parse_config([]), recipe.parse_config(["--compile-core"])
+    # added after runs had been made: off, the earlier folders; on, others (the battles differ
+    # from the eager core's at float rounding)
+    assert recipe.run_dir(compiled) != recipe.run_dir(base) == recipe.run_dir(recipe.parse_config([]))
+    assert recipe.anchor_dir(base).name == "anchor-3cc88a1fc9"  # the anchor's folder before the flag
+    assert recipe.anchor_dir(compiled) != recipe.anchor_dir(base)
+    for cfg, expected in ((base, False), (compiled, True)):
+        seq = recipe.make_sequence(cfg, "asymmetric_1:1s4z_vs_2s3z")  # meta-training, held-out, anchor
+        for task in (*seq.train_tasks, seq.test_task):
+            assert task.make_env(batch_size=[1]).core.compiled is expected, (task.name, expected)
+        learner = recipe.make_learner(cfg, "asymmetric_1:1s4z_vs_2s3z", 0, "qmix")
+        assert learner.test_task.make_env(batch_size=[1]).core.compiled is expected
 
 
 def test_runs_checkpoint_at_every_evaluation_unless_told_otherwise():
