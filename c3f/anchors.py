@@ -453,6 +453,8 @@ def train_anchor(
 
     Raises:
         ValueError: for a bad argument, naming it and its value.
+        StopRequested: a stop was requested (:mod:`c3f.stopping`): raised after the poll that was
+            running; the anchor keeps no checkpoint, so a rerun trains it again.
     """
     t0 = time.perf_counter()
     if config is None:

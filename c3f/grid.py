@@ -12,8 +12,15 @@ whatever ran where; so the table a recipe writes from them does not depend on th
   (:data:`RAY_RETRIES` times), and the retry resumes from the job's checkpoints: the nodes must
   share the run directory's file system.
 
-A stop signal (SIGTERM / SIGINT, see :mod:`c3f.stopping`) reaches every job: each stops at its
-next checkpoint, and the same command resumes.
+A stop signal (SIGTERM / SIGINT to this process, see :mod:`c3f.stopping`) reaches every job:
+
+* in this process and in the worker processes, each running job stops at its next checkpoint
+  (the workers handle the signals as stop requests from their start, between jobs too), and a job
+  that had not started when the stop came does not start;
+* on Ray, the tasks are cancelled where they are (Ray interrupts them; they keep their last
+  checkpoint, as after a lost worker): at most a checkpoint interval of each is done again.
+
+Either way the same command resumes.
 
 Examples:
     >>> run_grid(pow, [(2, 3), (3, 2)])
@@ -33,7 +40,13 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 from c3f.console import quiet_third_party_logs
-from c3f.stopping import StopRequested, requested_signal, stop_on_signals, stop_requested
+from c3f.stopping import (
+    StopRequested,
+    install_stop_handlers,
+    requested_signal,
+    stop_on_signals,
+    stop_requested,
+)
 
 __all__ = ["BACKENDS", "RAY_RETRIES", "check_ray_address", "exit_cleanly_on_stop", "run_grid"]
 
@@ -83,15 +96,28 @@ def run_grid(
     if processes == 1 or len(jobs) <= 1:
         return [job(*args) for args in jobs]
     context = multiprocessing.get_context("spawn")  # fork would copy torch's threads and locks
-    with ProcessPoolExecutor(max_workers=min(processes, len(jobs)), mp_context=context) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(processes, len(jobs)), mp_context=context, initializer=_init_worker
+    ) as pool:
         return list(pool.map(run_job_in_worker, [job] * len(jobs), *zip(*jobs, strict=True)))
 
 
+def _init_worker() -> None:
+    """A pool worker handles the stop signals as stop requests for its whole life: a worker between
+    two jobs that died of the main process's forwarded SIGTERM would break the pool, and the pool
+    would then kill the busy workers with a second one, before their checkpoints."""
+    quiet_third_party_logs()
+    install_stop_handlers(forward_to_children=False)
+
+
 def run_job_in_worker(job: Callable[..., T], *args: Any) -> T:
-    """``job(*args)`` in a worker process or Ray task, which handles the stop signals on its own.
-    (Ray titles a task's process after this name.)"""
+    """``job(*args)`` in a worker process or Ray task, which handles the stop signals on its own;
+    not started when a stop was requested before (the pool hands jobs to its workers ahead of
+    time). (Ray titles a task's process after this name.)"""
     quiet_third_party_logs()
     with stop_on_signals(forward_to_children=False):
+        if stop_requested():
+            raise StopRequested("not started: a stop had been requested", requested_signal())
         return job(*args)
 
 
@@ -116,7 +142,8 @@ def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
 
 def _run_on_ray(job: Callable[..., T], jobs: list[tuple], processes: int, address: str) -> list[T]:
     """Every job as a Ray task (one CPU each). A task whose worker dies is retried by Ray and resumes
-    from the job's checkpoints; a stop signal cancels the tasks, which leave their last checkpoint."""
+    from the job's checkpoints; a stop signal cancels the tasks (Ray interrupts a running one where
+    it is), which leave their last checkpoint."""
     try:
         import ray
     except ImportError:

@@ -25,6 +25,7 @@ from collections.abc import Iterator
 __all__ = [
     "StopRequested",
     "clear_stop",
+    "install_stop_handlers",
     "request_stop",
     "requested_signal",
     "stop_on_signals",
@@ -71,16 +72,17 @@ def requested_signal() -> int | None:
     return _signal_number[0] if _signal_number else None
 
 
-@contextlib.contextmanager
-def stop_on_signals(forward_to_children: bool = True) -> Iterator[None]:
-    """Within the block, SIGTERM and SIGINT request a clean stop instead of interrupting at once
-    (main thread only; elsewhere the block does nothing). With ``forward_to_children`` a stop
-    request is passed on as SIGTERM to this process's multiprocessing children (e.g. a
-    ``ProcessPoolExecutor``'s workers, which handle it with their own ``stop_on_signals``; a
-    SIGINT from a terminal reaches them by itself)."""
+def install_stop_handlers(forward_to_children: bool = True) -> dict[int, object]:
+    """From now on, SIGTERM and SIGINT request a clean stop (main thread only; elsewhere nothing is
+    installed): what :func:`stop_on_signals` does for a block, for the rest of the process (a
+    worker process, between its jobs too). Returns the previous handlers.
+
+    With ``forward_to_children`` a stop request is passed on as SIGTERM to this process's
+    multiprocessing children (e.g. a ``ProcessPoolExecutor``'s workers, which handle it with their
+    own handlers; a SIGINT from a terminal reaches them by itself). A second signal while the first
+    is pending restores the previous handlers and raises the signal again."""
     if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+        return {}
     previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
 
     def handle(signum, frame):
@@ -97,6 +99,14 @@ def stop_on_signals(forward_to_children: bool = True) -> Iterator[None]:
 
     for s in STOP_SIGNALS:
         signal.signal(s, handle)
+    return previous
+
+
+@contextlib.contextmanager
+def stop_on_signals(forward_to_children: bool = True) -> Iterator[None]:
+    """Within the block, SIGTERM and SIGINT request a clean stop instead of interrupting at once
+    (main thread only; elsewhere the block does nothing); see :func:`install_stop_handlers`."""
+    previous = install_stop_handlers(forward_to_children)
     try:
         yield
     finally:

@@ -74,7 +74,8 @@ Run:
 and C3F-mean share their meta-training runs, so they are one job; the anchor of a sequence and seed
 is one more), ``--backend ray`` runs them as Ray tasks (on a local Ray of ``--jobs`` CPUs, or on
 the cluster at ``--address``); the outputs are the one-process run's. SIGTERM / Ctrl-C stops every
-run at its next poll with a checkpoint (exit 143 / 130); the same command resumes.
+run at its next poll with a checkpoint (exit 143 / 130; on Ray the tasks are interrupted and keep
+their last checkpoint; the anchor keeps none and trains again); the same command resumes.
 """
 
 from __future__ import annotations
@@ -202,8 +203,9 @@ class Config:
     bootstrap_resamples: int = 10_000
     outdir: str = "runs/c3f_skirmish"
     threads: int = 1  # torch intra-op threads per process
-    # grid jobs (one per sequence, seed and method, C3F and C3F-mean together) run in this many
-    # processes at once; a job is one core's work (--threads 1)
+    # grid jobs (one per sequence, seed and method, C3F and C3F-mean together, and one per sequence
+    # and seed for the anchor) run in this many processes at once; a job is one core's work
+    # (--threads 1)
     jobs: int = 1
     backend: str = "local"  # "local": processes on this machine; "ray": Ray tasks (pip install 'c3f[ray]')
     address: str = (
@@ -726,7 +728,6 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(cfg.threads)
     outdir = Path(cfg.outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    refs = {sequence: references(cfg, sequence) for sequence in sequence_list(cfg)}
     jobs = grid(cfg)
     # SIGTERM / SIGINT stop every run at its next checkpoint; the same command resumes.
     with exit_cleanly_on_stop():
@@ -742,6 +743,7 @@ def main(argv: list[str] | None = None) -> None:
             for (sequence, seed, _), result in zip(jobs, results, strict=True)
             for label in result
         }
+        refs = {sequence: references(cfg, sequence) for sequence in sequence_list(cfg)}
         # the outputs list the runs in the order of the flags, whatever order the jobs ran in
         runs = {
             (sequence, label, seed): done[(sequence, label, seed)]

@@ -3,11 +3,21 @@ exit of a recipe's main on a stop."""
 
 import os
 import signal
+import threading
+import time
+from pathlib import Path
 
 import pytest
 
 from c3f.grid import check_ray_address, exit_cleanly_on_stop, run_grid
-from c3f.stopping import StopRequested, clear_stop, request_stop, stop_requested
+from c3f.stopping import (
+    StopRequested,
+    clear_stop,
+    request_stop,
+    requested_signal,
+    stop_on_signals,
+    stop_requested,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -94,3 +104,63 @@ def test_a_signal_after_the_jobs_lets_the_outputs_finish_then_exits(capsys):
 def test_an_error_that_is_no_stop_passes_through():
     with pytest.raises(ValueError, match="no stop"), exit_cleanly_on_stop():
         raise ValueError("no stop")
+
+
+# -- a stop while worker processes run the jobs ----------------------------------------------------
+# Jobs of the pool's workers (module-level: pickled by reference, this module imported there).
+def _short_job(folder: str, name: str) -> str:
+    (Path(folder) / f"{name}.done").touch()
+    return name
+
+
+def _job_until_stopped(folder: str, name: str) -> str:
+    """A training loop's stop: polls until a stop is requested, then ends at its 'checkpoint'."""
+    (Path(folder) / f"{name}.started").touch()
+    deadline = time.monotonic() + 60
+    while not stop_requested():
+        assert time.monotonic() < deadline, "no stop reached the job"
+        time.sleep(0.02)
+    (Path(folder) / f"{name}.stopped").touch()
+    raise StopRequested(f"{name} stopped at its checkpoint", requested_signal())
+
+
+def _sigterm_once(folder: Path, *names: str) -> threading.Timer:
+    """SIGTERM to this process once ``folder`` holds every file of ``names``."""
+
+    def wait_then_signal():
+        deadline = time.monotonic() + 120
+        while not all((folder / n).exists() for n in names) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    thread = threading.Thread(target=wait_then_signal, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_stop_reaches_the_busy_worker_past_an_idle_one(tmp_path):
+    """The short job's worker is idle when SIGTERM comes (forwarded to both workers): it must not
+    die of it (which would break the pool, whose clean-up kills the busy worker at once)."""
+    folder = str(tmp_path)
+    signaller = _sigterm_once(tmp_path, "short.done", "long.started")
+    with pytest.raises(StopRequested, match="long stopped at its checkpoint"), stop_on_signals():
+        run_grid(_dispatch, [("short", folder, "short"), ("long", folder, "long")], processes=2)
+    signaller.join()
+    assert (tmp_path / "long.stopped").exists()
+
+
+def test_a_job_handed_out_before_the_stop_does_not_start(tmp_path):
+    """Both workers busy, a third job queued for them (the pool hands out jobs ahead of time)."""
+    folder = str(tmp_path)
+    signaller = _sigterm_once(tmp_path, "a.started", "b.started")
+    with pytest.raises(StopRequested), stop_on_signals():
+        run_grid(
+            _dispatch, [("long", folder, "a"), ("long", folder, "b"), ("short", folder, "late")], processes=2
+        )
+    signaller.join()
+    assert (tmp_path / "a.stopped").exists() and (tmp_path / "b.stopped").exists()
+    assert not (tmp_path / "late.done").exists()
+
+
+def _dispatch(kind: str, folder: str, name: str) -> str:
+    return (_short_job if kind == "short" else _job_until_stopped)(folder, name)
