@@ -322,3 +322,15 @@ def test_sigterm_stops_cleanly_and_the_rerun_gives_the_uninterrupted_outputs(tin
     rerun = _run(*args)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert _outputs(tmp_path) == _outputs(single)
+
+
+def test_the_grid_puts_the_methods_that_share_runs_in_one_job():
+    """C3F and C3F-mean fine-tune from the same meta-training runs (the files of one job);
+    DCG-transfer, of the same algorithm, writes files of its own; the anchor is a job per seed."""
+    cfg = recipe.parse_config(["--methods", "C3F,DCG,C3F-mean,QMIX", "--seeds", "0,1"])
+    s = recipe.EASIEST
+    assert recipe.grid(cfg) == [
+        *[(s, 0, ("C3F", "C3F-mean")), (s, 0, ("DCG",)), (s, 0, ("QMIX",)), (s, 0, ("anchor",))],
+        *[(s, 1, ("C3F", "C3F-mean")), (s, 1, ("DCG",)), (s, 1, ("QMIX",)), (s, 1, ("anchor",))],
+    ]
+    assert (s, 0, ("anchor",)) not in recipe.grid(recipe.parse_config([*TINY, "--no-anchor"]))
