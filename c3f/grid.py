@@ -17,8 +17,9 @@ A stop signal (SIGTERM / SIGINT to this process, see :mod:`c3f.stopping`) reache
 * in this process and in the worker processes, each running job stops at its next checkpoint
   (the workers handle the signals as stop requests from their start, between jobs too), and a job
   that had not started when the stop came does not start;
-* on Ray, the tasks are cancelled where they are (Ray interrupts them; they keep their last
-  checkpoint, as after a lost worker): at most a checkpoint interval of each is done again.
+* on Ray, the same: the driver sets a flag (a Ray actor) that every task watches; a task still
+  running :data:`RAY_STOP_WAIT_S` later is cancelled, interrupted where it is (it keeps its last
+  checkpoint, as after a lost worker).
 
 Either way the same command resumes.
 
@@ -34,21 +35,32 @@ import multiprocessing
 import signal
 import socket
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from c3f.console import quiet_third_party_logs
 from c3f.stopping import (
     StopRequested,
+    clear_stop,
     install_stop_handlers,
+    request_stop,
     requested_signal,
     stop_on_signals,
     stop_requested,
 )
 
-__all__ = ["BACKENDS", "RAY_RETRIES", "check_ray_address", "exit_cleanly_on_stop", "run_grid"]
+__all__ = [
+    "BACKENDS",
+    "RAY_RETRIES",
+    "RAY_STOP_WAIT_S",
+    "check_ray_address",
+    "exit_cleanly_on_stop",
+    "run_grid",
+]
 
 T = TypeVar("T")
 
@@ -56,6 +68,9 @@ T = TypeVar("T")
 BACKENDS = ("local", "ray")
 #: Ray retries a task whose worker died this often (each retry resumes from the checkpoints).
 RAY_RETRIES = 3
+#: Seconds a stopped grid waits for its Ray tasks to reach their next checkpoint before it cancels
+#: the rest (a poll of a paper-scale job takes seconds to a minute).
+RAY_STOP_WAIT_S = 300.0
 
 
 def run_grid(
@@ -110,15 +125,70 @@ def _init_worker() -> None:
     install_stop_handlers(forward_to_children=False)
 
 
-def run_job_in_worker(job: Callable[..., T], *args: Any) -> T:
+def run_job_in_worker(job: Callable[..., T], *args: Any, stop_flag: Any = None) -> T:
     """``job(*args)`` in a worker process or Ray task, which handles the stop signals on its own;
     not started when a stop was requested before (the pool hands jobs to its workers ahead of
-    time). (Ray titles a task's process after this name.)"""
+    time). In a Ray task (``stop_flag``: the driver's :class:`_StopFlag` actor) a thread watches the
+    flag and requests the stop in this process when the driver sets it; a stopped job returns a
+    :class:`_Stopped` (Ray takes a ``KeyboardInterrupt`` for a cancelled task). (Ray titles a
+    task's process after this function.)"""
     quiet_third_party_logs()
     with stop_on_signals(forward_to_children=False):
-        if stop_requested():
-            raise StopRequested("not started: a stop had been requested", requested_signal())
-        return job(*args)
+        if stop_flag is None:
+            return _start(job, args)
+        clear_stop()  # a Ray worker process runs one task after another
+        watching = _watch(stop_flag)
+        try:
+            return _start(job, args)
+        except StopRequested as stop:
+            return _Stopped(str(stop))
+        finally:
+            watching.set()
+
+
+def _start(job: Callable[..., T], args: tuple) -> T:
+    if stop_requested():
+        raise StopRequested("not started: a stop had been requested", requested_signal())
+    return job(*args)
+
+
+class _StopFlag:
+    """A Ray actor: the driver sets it on a stop; every task of the grid watches it."""
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+
+class _Stopped(NamedTuple):
+    """What a Ray task returns when its job stopped at a checkpoint (the job's stop message)."""
+
+    message: str
+
+
+def _watch(stop_flag: Any, every_s: float = 1.0) -> threading.Event:
+    """A daemon thread that requests a stop in this process once ``stop_flag`` is set; ends when
+    the returned event is set (or the flag cannot be read: the driver is gone)."""
+    import ray
+
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.wait(every_s):
+            try:
+                if ray.get(stop_flag.is_set.remote()):
+                    request_stop(signal.SIGTERM)
+                    return
+            except Exception:  # noqa: BLE001 -- the driver and its actor are gone: nothing to watch
+                return
+
+    threading.Thread(target=watch, name="c3f-stop-flag", daemon=True).start()
+    return done
 
 
 def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
@@ -142,8 +212,10 @@ def check_ray_address(address: str, timeout_s: float = 5.0) -> None:
 
 def _run_on_ray(job: Callable[..., T], jobs: list[tuple], processes: int, address: str) -> list[T]:
     """Every job as a Ray task (one CPU each). A task whose worker dies is retried by Ray and resumes
-    from the job's checkpoints; a stop signal cancels the tasks (Ray interrupts a running one where
-    it is), which leave their last checkpoint."""
+    from the job's checkpoints. On a stop signal the driver sets the grid's stop flag, which every
+    task watches: each running job stops at its next checkpoint, as in a local worker; a task still
+    running :data:`RAY_STOP_WAIT_S` later is cancelled (Ray interrupts it where it is; it keeps its
+    last checkpoint)."""
     try:
         import ray
     except ImportError:
@@ -156,18 +228,28 @@ def _run_on_ray(job: Callable[..., T], jobs: list[tuple], processes: int, addres
     # ray.init installs its own SIGTERM handler (it aborts the driver): ours again, over it.
     try:
         with stop_on_signals(forward_to_children=False):
+            stop_flag = ray.remote(num_cpus=0)(_StopFlag).remote()
             task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
-            pending = [task.remote(job, *args) for args in jobs]
-            refs = list(pending)
-            while pending:
+            refs = [task.remote(job, *args, stop_flag=stop_flag) for args in jobs]
+            pending = list(refs)
+            while pending and not stop_requested():
                 _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
-                if stop_requested():
-                    for ref in pending:
-                        ray.cancel(ref)
-                    raise StopRequested(
-                        "stopped the Ray tasks; each keeps its last checkpoint", requested_signal()
-                    )
-            return ray.get(refs)
+            if pending:  # stopped: every task to its next checkpoint, then the laggards cancelled
+                stop_flag.set.remote()
+                deadline = time.monotonic() + RAY_STOP_WAIT_S
+                while pending and time.monotonic() < deadline:  # short waits: a second signal acts
+                    _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
+                for ref in pending:
+                    ray.cancel(ref)
+            done = [ref for ref in refs if ref not in pending]
+            results = ray.get(done)
+            stopped = [r.message for r in results if isinstance(r, _Stopped)]
+            if pending or stopped:
+                message = "stopped the Ray tasks at their checkpoints: " + ("; ".join(stopped) or "none ran")
+                if pending:
+                    message += f"; {len(pending)} cancelled, at their last checkpoint"
+                raise StopRequested(message, requested_signal())
+            return results
     finally:
         ray.shutdown()
 

@@ -74,8 +74,8 @@ Run:
 and C3F-mean share their meta-training runs, so they are one job; the anchor of a sequence and seed
 is one more), ``--backend ray`` runs them as Ray tasks (on a local Ray of ``--jobs`` CPUs, or on
 the cluster at ``--address``); the outputs are the one-process run's. SIGTERM / Ctrl-C stops every
-run at its next poll with a checkpoint (exit 143 / 130; on Ray the tasks are interrupted and keep
-their last checkpoint; the anchor keeps none and trains again); the same command resumes.
+run at its next poll with a checkpoint, on Ray too (exit 143 / 130; the anchor keeps no
+checkpoint and trains again); the same command resumes.
 """
 
 from __future__ import annotations

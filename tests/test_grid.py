@@ -3,6 +3,7 @@ exit of a recipe's main on a stop."""
 
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -164,3 +165,18 @@ def test_a_job_handed_out_before_the_stop_does_not_start(tmp_path):
 
 def _dispatch(kind: str, folder: str, name: str) -> str:
     return (_short_job if kind == "short" else _job_until_stopped)(folder, name)
+
+
+@pytest.mark.slow
+def test_a_stop_on_ray_lets_every_task_reach_its_checkpoint(tmp_path):
+    ray = pytest.importorskip("ray")
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs, into Ray's workers
+    folder = str(tmp_path)
+    signaller = _sigterm_once(tmp_path, "a.started", "b.started")
+    with pytest.raises(StopRequested) as stopped, stop_on_signals():
+        run_grid(_dispatch, [("long", folder, "a"), ("long", folder, "b")], processes=2, backend="ray")
+    signaller.join()
+    assert (tmp_path / "a.stopped").exists() and (tmp_path / "b.stopped").exists()
+    message = str(stopped.value)
+    assert "a stopped at its checkpoint" in message and "b stopped at its checkpoint" in message
+    assert "cancelled" not in message

@@ -210,6 +210,8 @@ def test_sigterm_and_sigint_stop_cleanly_and_the_rerun_gives_the_uninterrupted_r
     assert proc.returncode == 128 + sig, err[-3000:]
     assert "stopped cleanly" in err and "resumes" in err
     assert "Traceback" not in err
+    if flags:  # the Ray task stopped at its checkpoint too, as a local run does
+        assert "stopped the Ray tasks at their checkpoints: stopped after episode" in err, err[-3000:]
     rerun = _start(tmp_path, *flags)
     out, err = rerun.communicate(timeout=300)
     assert rerun.returncode == 0, err[-3000:]
