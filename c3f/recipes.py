@@ -151,6 +151,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "meta_targets": "self",
     "compile_max_plus": False,
     "compile_core": False,
+    "rode_role_update_steps": 50_000,
 }
 
 

@@ -189,6 +189,10 @@ class Config:
     # DCG's TD target: its max-plus through torch.compile, 12-15 % less time per update on a 2-core
     # CPU after ~12 s of compilation per batch shape (docs/throughput.md); not bit-for-bit eager
     compile_max_plus: bool = False
+    # RODE's env steps before it clusters its action representations into roles (its default,
+    # rode.yaml's, was set for runs of millions of steps; until then every action value is equal).
+    # The count carries over from a run to the next, as the parameters do.
+    rode_role_update_steps: int = 50_000
     # every battle of the methods and the anchor on the compiled core (SkirmishCore(compile=True):
     # the same rules, positions to float rounding, so not bit-for-bit the eager battles); about
     # 1 min of compilation per process (one graph per batch size: the poll's, the evaluation's)
@@ -277,6 +281,7 @@ def parse_config(argv: list[str] | None = None) -> Config:
         "updates_per_episode",
         "eps_anneal_steps",
         "fine_tune_eps_anneal_steps",
+        "rode_role_update_steps",
         "anchor_frames",
         "anchor_eval_every_frames",
         "bootstrap_resamples",
@@ -413,6 +418,7 @@ def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Al
         "hidden_size": cfg.hidden_size,
         "eps_anneal_steps": cfg.eps_anneal_steps,
         **({"compile_max_plus": True} if name == "dcg" and cfg.compile_max_plus else {}),
+        **({"role_update_steps": cfg.rode_role_update_steps} if name == "rode" else {}),
     }
     algorithm = make_algorithm(name, **settings)
     if fine_tune:

@@ -255,7 +255,8 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
     DCG algorithm) gets the value."""
     base = recipe.parse_config([])
     settings = dataclasses.asdict(base)
-    skip = {*recipe.NOT_TRAINING_SETTINGS, "meta_updates", "meta_targets", "compile_max_plus", "compile_core"}
+    later = ("meta_updates", "meta_targets", "compile_max_plus", "compile_core", "rode_role_update_steps")
+    skip = {*recipe.NOT_TRAINING_SETTINGS, *later}
     before = hashlib.sha1(
         json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
     ).hexdigest()[:10]
@@ -334,3 +335,12 @@ def test_the_grid_puts_the_methods_that_share_runs_in_one_job():
         *[(s, 1, ("C3F", "C3F-mean")), (s, 1, ("DCG",)), (s, 1, ("QMIX",)), (s, 1, ("anchor",))],
     ]
     assert (s, 0, ("anchor",)) not in recipe.grid(recipe.parse_config([*TINY, "--no-anchor"]))
+
+
+def test_rodes_clustering_step_reaches_rode_alone_and_has_run_folders_of_its_own():
+    base, early = recipe.parse_config([]), recipe.parse_config(["--rode-role-update-steps", "10000"])
+    assert recipe.run_dir(early) != recipe.run_dir(base) == recipe.run_dir(recipe.parse_config([]))
+    for fine_tune in (False, True):
+        assert recipe.make_method_algorithm(early, "rode", fine_tune).config.role_update_steps == 10_000
+        assert recipe.make_method_algorithm(base, "rode", fine_tune).config.role_update_steps == 50_000
+        assert not hasattr(recipe.make_method_algorithm(early, "qmix", fine_tune).config, "role_update_steps")
