@@ -17,9 +17,9 @@ A stop signal (SIGTERM / SIGINT to this process, see :mod:`c3f.stopping`) reache
 * in this process and in the worker processes, each running job stops at its next checkpoint
   (the workers handle the signals as stop requests from their start, between jobs too), and a job
   that had not started when the stop came does not start;
-* on Ray, the same: the driver sets a flag (a Ray actor) that every task watches; a task still
-  running :data:`RAY_STOP_WAIT_S` later is cancelled, interrupted where it is (it keeps its last
-  checkpoint, as after a lost worker).
+* on Ray, the same: the driver sets a flag (a Ray actor on its node) that every task watches
+  and that a queued task reads before it starts; a task still running :data:`RAY_STOP_WAIT_S`
+  later is killed (it keeps its last checkpoint, as after a lost worker).
 
 Either way the same command resumes.
 
@@ -97,7 +97,8 @@ def run_grid(
         ValueError: a bad ``processes``, ``backend`` or an ``address`` without Ray.
         SystemExit: ``address`` does not answer (:func:`check_ray_address`; nothing has run), or
             Ray is not installed.
-        StopRequested: a stop signal arrived; every job stopped at a checkpoint.
+        StopRequested: a stop signal arrived; every job stopped at a checkpoint (on Ray, or was
+            killed :data:`RAY_STOP_WAIT_S` later, keeping its last one).
     """
     if not isinstance(processes, int) or isinstance(processes, bool) or processes < 1:
         raise ValueError(f"processes={processes!r}; expected an int >= 1")
@@ -137,6 +138,10 @@ def run_job_in_worker(job: Callable[..., T], *args: Any, stop_flag: Any = None) 
         if stop_flag is None:
             return _start(job, args)
         clear_stop()  # a Ray worker process runs one task after another
+        import ray
+
+        if ray.get(stop_flag.is_set.remote()):  # queued behind busy CPUs when the stop came
+            return _Stopped("not started: a stop had been requested")
         watching = _watch(stop_flag)
         try:
             return _start(job, args)
@@ -173,7 +178,7 @@ class _Stopped(NamedTuple):
 
 def _watch(stop_flag: Any, every_s: float = 1.0) -> threading.Event:
     """A daemon thread that requests a stop in this process once ``stop_flag`` is set; ends when
-    the returned event is set (or the flag cannot be read: the driver is gone)."""
+    the returned event is set (the task's end)."""
     import ray
 
     done = threading.Event()
@@ -181,11 +186,11 @@ def _watch(stop_flag: Any, every_s: float = 1.0) -> threading.Event:
     def watch() -> None:
         while not done.wait(every_s):
             try:
-                if ray.get(stop_flag.is_set.remote()):
+                if ray.get(stop_flag.is_set.remote(), timeout=30):
                     request_stop(signal.SIGTERM)
                     return
-            except Exception:  # noqa: BLE001 -- the driver and its actor are gone: nothing to watch
-                return
+            except Exception:  # noqa: BLE001 -- unreachable for now (a restarting actor): ask again
+                continue
 
     threading.Thread(target=watch, name="c3f-stop-flag", daemon=True).start()
     return done
@@ -218,40 +223,60 @@ def _run_on_ray(job: Callable[..., T], jobs: list[tuple], processes: int, addres
     last checkpoint)."""
     try:
         import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
     except ImportError:
         raise SystemExit("--backend ray needs Ray: pip install 'c3f[ray]'") from None
     if address:
         check_ray_address(address)
+    # ray.init installs its own SIGTERM handler (it aborts the driver): the one from before, again
+    # (so that a second signal during the stop does what it does without Ray, and the outputs after
+    # the grid are written under the caller's handler).
+    before = signal.getsignal(signal.SIGTERM)
+    if address:
         ray.init(address=address, log_to_driver=True)
     else:
         ray.init(num_cpus=processes, include_dashboard=False, object_store_memory=256 * 2**20)
-    # ray.init installs its own SIGTERM handler (it aborts the driver): ours again, over it.
+    signal.signal(signal.SIGTERM, before)
     try:
         with stop_on_signals(forward_to_children=False):
-            stop_flag = ray.remote(num_cpus=0)(_StopFlag).remote()
+            # on the driver's node, which is there as long as the grid (a lost worker node must
+            # not take the flag with it); restarted by Ray if its process dies
+            stop_flag = (
+                ray.remote(num_cpus=0, max_restarts=-1)(_StopFlag)
+                .options(
+                    scheduling_strategy=NodeAffinitySchedulingStrategy(
+                        ray.get_runtime_context().get_node_id(), soft=False
+                    )
+                )
+                .remote()
+            )
             task = ray.remote(num_cpus=1, max_retries=RAY_RETRIES)(run_job_in_worker)
             refs = [task.remote(job, *args, stop_flag=stop_flag) for args in jobs]
             pending = list(refs)
             while pending and not stop_requested():
                 _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
             if pending:  # stopped: every task to its next checkpoint, then the laggards cancelled
-                stop_flag.set.remote()
                 deadline = time.monotonic() + RAY_STOP_WAIT_S
                 while pending and time.monotonic() < deadline:  # short waits: a second signal acts
+                    stop_flag.set.remote()  # again each time: a restarted actor starts unset
                     _, pending = ray.wait(pending, num_returns=len(pending), timeout=1.0)
                 for ref in pending:
-                    ray.cancel(ref)
+                    # force: a task's own stop handler takes Ray's soft cancel (a SIGINT) for a stop
+                    ray.cancel(ref, force=True)
             done = [ref for ref in refs if ref not in pending]
             results = ray.get(done)
             stopped = [r.message for r in results if isinstance(r, _Stopped)]
             if pending or stopped:
-                message = "stopped the Ray tasks at their checkpoints: " + ("; ".join(stopped) or "none ran")
+                message = "stopped the Ray tasks at their checkpoints: " + (
+                    "; ".join(stopped) or "none reached one"
+                )
                 if pending:
                     message += f"; {len(pending)} cancelled, at their last checkpoint"
                 raise StopRequested(message, requested_signal())
             return results
     finally:
         ray.shutdown()
+        signal.signal(signal.SIGTERM, before)
 
 
 @contextlib.contextmanager

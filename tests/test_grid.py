@@ -46,7 +46,11 @@ def test_worker_processes_give_the_results_in_the_grids_order():
 @pytest.mark.slow
 def test_ray_tasks_give_the_results_in_the_grids_order():
     pytest.importorskip("ray")
-    assert run_grid(pow, JOBS, processes=2, backend="ray") == [2**k for k in range(7)]
+    with stop_on_signals():
+        handler = signal.getsignal(signal.SIGTERM)
+        assert run_grid(pow, JOBS, processes=2, backend="ray") == [2**k for k in range(7)]
+        # ray.init's own SIGTERM handler (it aborts the driver) is gone with the grid
+        assert signal.getsignal(signal.SIGTERM) is handler
 
 
 @pytest.mark.parametrize(
@@ -173,10 +177,34 @@ def test_a_stop_on_ray_lets_every_task_reach_its_checkpoint(tmp_path):
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs, into Ray's workers
     folder = str(tmp_path)
     signaller = _sigterm_once(tmp_path, "a.started", "b.started")
+    jobs = [("long", folder, "a"), ("long", folder, "b"), ("short", folder, "late")]  # 2 CPUs
     with pytest.raises(StopRequested) as stopped, stop_on_signals():
-        run_grid(_dispatch, [("long", folder, "a"), ("long", folder, "b")], processes=2, backend="ray")
+        run_grid(_dispatch, jobs, processes=2, backend="ray")
     signaller.join()
     assert (tmp_path / "a.stopped").exists() and (tmp_path / "b.stopped").exists()
+    assert not (tmp_path / "late.done").exists()  # queued behind a and b: not started
     message = str(stopped.value)
     assert "a stopped at its checkpoint" in message and "b stopped at its checkpoint" in message
-    assert "cancelled" not in message
+    assert "not started" in message and "cancelled" not in message
+
+
+def _job_that_ignores_stops(folder: str, name: str) -> str:
+    (Path(folder) / f"{name}.started").touch()
+    time.sleep(120)
+    (Path(folder) / f"{name}.done").touch()
+    return name
+
+
+@pytest.mark.slow
+def test_a_ray_task_that_does_not_stop_is_killed_after_the_wait(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    import c3f.grid
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    monkeypatch.setattr(c3f.grid, "RAY_STOP_WAIT_S", 3.0)
+    signaller = _sigterm_once(tmp_path, "slow.started")
+    start = time.monotonic()
+    with pytest.raises(StopRequested, match="none reached one; 1 cancelled"), stop_on_signals():
+        run_grid(_job_that_ignores_stops, [(str(tmp_path), "slow")], processes=1, backend="ray")
+    signaller.join()
+    assert time.monotonic() - start < 100 and not (tmp_path / "slow.done").exists()
