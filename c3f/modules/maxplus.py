@@ -108,6 +108,12 @@ def _check_finite(
     otherwise decide the argmax silently (NaN compares false, so argmax returns action 0)."""
     if not values_checkable():
         return
+    # A sum is finite only if every summand is (an infinity or a NaN makes it infinite or NaN), so
+    # one reduction clears the common case; only a non-finite sum (or an overflow) pays for the
+    # elementwise search, about 20x the sum on a training batch's payoffs.
+    available = utilities if action_mask is None else utilities.masked_fill(~action_mask, 0.0)
+    if bool(torch.isfinite(available.sum() + payoffs.sum())):
+        return
     bad = ~torch.isfinite(utilities)
     if action_mask is not None:
         bad &= action_mask

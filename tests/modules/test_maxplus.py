@@ -644,3 +644,48 @@ def test_public_doc_examples_climbing_game():
         assert fn(torch.zeros(2, 3), climbing, graph, action_mask=mask).tolist() == [1, 1]
     assert joint_q(torch.zeros(2, 3), climbing, graph, torch.tensor([0, 0])).item() == 11.0
     assert not math.isnan(joint_q(torch.zeros(2, 3), climbing, graph, torch.tensor([2, 2])).item())
+
+
+@pytest.mark.parametrize("fn", [max_plus, brute_force_argmax], ids=lambda f: f.__name__)
+@pytest.mark.parametrize(
+    ("tensor", "index", "value"),
+    [
+        ("payoffs", (3, 1, 0, 1), math.nan),
+        ("payoffs", (0, 0, 1, 1), -math.inf),
+        ("utilities", (2, 1, 1), math.inf),
+        ("utilities", (5, 2, 0), math.nan),
+    ],
+)
+def test_non_finite_inputs_raise_naming_the_tensor_value_and_index(fn, tensor, index, value):
+    gen = torch.Generator().manual_seed(21)
+    graph = CoordinationGraph.full(3)
+    u, p, _, _ = _instance(gen, (6,), graph, 2)
+    inputs = {"utilities": u, "payoffs": p}
+    inputs[tensor][index] = value
+    with pytest.raises(
+        ValueError, match=re.escape(f"{tensor} has the non-finite value {value} at index {list(index)}")
+    ):
+        fn(u, p, graph)
+
+
+def test_an_unavailable_action_may_carry_minus_infinity():
+    gen = torch.Generator().manual_seed(22)
+    graph = CoordinationGraph.full(3)
+    u, p, mask, _ = _instance(gen, (16,), graph, 4, mask_p=0.4)
+    result = max_plus(u.masked_fill(~mask, -math.inf), p, graph, action_mask=mask)
+    assert torch.equal(result, max_plus(u, p, graph, action_mask=mask))
+
+
+def test_finite_inputs_whose_sum_overflows_are_accepted_and_solved_as_scaled_down():
+    # The finiteness check sums the inputs first; finite values whose sum overflows float32 must
+    # still pass. Scaling by a power of two is exact in every step of max-plus (no overflow here:
+    # each message is a few payoffs), so the actions are those of the unscaled instance.
+    gen = torch.Generator().manual_seed(23)
+    graph = CoordinationGraph.full(5)
+    u, p, mask, _ = _instance(gen, (64,), graph, 5, mask_p=0.3)
+    p = p.abs()
+    scale = 2.0**120
+    assert math.isinf((p * scale).sum().item())  # the check's sum does overflow
+    assert torch.equal(
+        max_plus(u * scale, p * scale, graph, action_mask=mask), max_plus(u, p, graph, action_mask=mask)
+    )
