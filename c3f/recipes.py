@@ -152,6 +152,7 @@ LATER_SETTINGS: dict[str, Any] = {
     "compile_max_plus": False,
     "compile_core": False,
     "rode_role_update_steps": 50_000,
+    "rode_role_space_rule": "smac",
 }
 
 

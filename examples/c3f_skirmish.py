@@ -107,6 +107,7 @@ from c3f.grid import exit_cleanly_on_stop, run_grid  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
+from c3f.modules.rode import ROLE_SPACE_RULES  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
 from c3f.recipes import (  # noqa: E402
     parse_recipe_config,
@@ -193,6 +194,10 @@ class Config:
     # rode.yaml's, was set for runs of millions of steps; until then every action value is equal).
     # The count carries over from a run to the next, as the parameters do.
     rode_role_update_steps: int = 50_000
+    # how RODE's clusters of actions become role action spaces: "smac" (the reference's rule, which
+    # drops a cluster of a single action, so that action is in no role: on asymmetric_1 it left an
+    # enemy no role could attack) or "clusters" (every non-empty cluster a role)
+    rode_role_space_rule: str = "smac"
     # every battle of the methods and the anchor on the compiled core (SkirmishCore(compile=True):
     # the same rules, positions to float rounding, so not bit-for-bit the eager battles); about
     # 1 min of compilation per process (one graph per batch size: the poll's, the evaluation's)
@@ -317,6 +322,10 @@ def parse_config(argv: list[str] | None = None) -> Config:
     require(parser, cfg, "positive_int", "meta_updates")
     if cfg.meta_targets not in META_TARGETS:
         parser.error(f"--meta-targets {cfg.meta_targets!r}; expected one of {list(META_TARGETS)}")
+    if cfg.rode_role_space_rule not in ROLE_SPACE_RULES:
+        parser.error(
+            f"--rode-role-space-rule {cfg.rode_role_space_rule!r}; expected one of {list(ROLE_SPACE_RULES)}"
+        )
     return cfg
 
 
@@ -418,7 +427,11 @@ def make_method_algorithm(cfg: Config, name: str, fine_tune: bool = False) -> Al
         "hidden_size": cfg.hidden_size,
         "eps_anneal_steps": cfg.eps_anneal_steps,
         **({"compile_max_plus": True} if name == "dcg" and cfg.compile_max_plus else {}),
-        **({"role_update_steps": cfg.rode_role_update_steps} if name == "rode" else {}),
+        **(
+            {"role_update_steps": cfg.rode_role_update_steps, "role_space_rule": cfg.rode_role_space_rule}
+            if name == "rode"
+            else {}
+        ),
     }
     algorithm = make_algorithm(name, **settings)
     if fine_tune:

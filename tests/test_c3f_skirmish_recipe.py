@@ -255,7 +255,14 @@ def test_settings_added_later_keep_the_earlier_runs_folders_until_set_otherwise(
     DCG algorithm) gets the value."""
     base = recipe.parse_config([])
     settings = dataclasses.asdict(base)
-    later = ("meta_updates", "meta_targets", "compile_max_plus", "compile_core", "rode_role_update_steps")
+    later = (
+        "meta_updates",
+        "meta_targets",
+        "compile_max_plus",
+        "compile_core",
+        "rode_role_update_steps",
+        "rode_role_space_rule",
+    )
     skip = {*recipe.NOT_TRAINING_SETTINGS, *later}
     before = hashlib.sha1(
         json.dumps({k: v for k, v in settings.items() if k not in skip}, sort_keys=True).encode()
@@ -344,3 +351,20 @@ def test_rodes_clustering_step_reaches_rode_alone_and_has_run_folders_of_its_own
         assert recipe.make_method_algorithm(early, "rode", fine_tune).config.role_update_steps == 10_000
         assert recipe.make_method_algorithm(base, "rode", fine_tune).config.role_update_steps == 50_000
         assert not hasattr(recipe.make_method_algorithm(early, "qmix", fine_tune).config, "role_update_steps")
+
+
+def test_rodes_role_space_rule_reaches_rode_alone_and_has_run_folders_of_its_own():
+    base, clusters = recipe.parse_config([]), recipe.parse_config(["--rode-role-space-rule", "clusters"])
+    assert recipe.run_dir(clusters) != recipe.run_dir(base)
+    for fine_tune in (False, True):
+        assert recipe.make_method_algorithm(clusters, "rode", fine_tune).config.role_space_rule == "clusters"
+        assert recipe.make_method_algorithm(base, "rode", fine_tune).config.role_space_rule == "smac"
+        assert not hasattr(
+            recipe.make_method_algorithm(clusters, "dicg", fine_tune).config, "role_space_rule"
+        )
+
+
+def test_an_unknown_role_space_rule_is_refused_naming_the_flag(capsys):
+    with pytest.raises(SystemExit):
+        recipe.parse_config(["--rode-role-space-rule", "roles"])
+    assert "--rode-role-space-rule 'roles'; expected one of ['smac', 'clusters']" in capsys.readouterr().err
