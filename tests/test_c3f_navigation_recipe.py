@@ -202,6 +202,9 @@ def test_a_ray_address_that_does_not_answer_is_refused_before_anything_runs(tmp_
     assert not (tmp_path / "runs").exists() and not (tmp_path / "table.csv").exists()
 
 
+# About 40 s on a 2-core Xeon: with the slow tests; a population's members equal separate runs in
+# tests/meta/test_population_learner.py, in the default run.
+@pytest.mark.slow
 def test_a_population_job_trains_its_seeds_together(tmp_path):
     recipe = load_recipe("c3f_navigation")
     args = [*TINY, "--seeds", "3,5,7", "--population", "2", "--methods", "C3F,DCG-scratch,DCG-multitask"]

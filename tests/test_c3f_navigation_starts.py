@@ -40,6 +40,8 @@ def _table_cell(path: Path, method: str, column: str) -> float:
     return float(row[column].split(" [")[0])  # one seed: "x [x, x]"
 
 
+# A diagnostic recipe behind a whole Table I run (about 40 s on a 2-core Xeon): with the slow tests.
+@pytest.mark.slow
 def test_a_finished_run_gives_every_start_its_distances_and_its_scores(tmp_path, capsys):
     starts = load_recipe("c3f_navigation_starts")
     args = [*TINY, "--outdir", str(tmp_path)]

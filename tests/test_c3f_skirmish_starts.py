@@ -32,6 +32,8 @@ def _distance(a, b) -> float:
     return math.sqrt(sum(float((a[k] - b[k]).double().square().sum()) for k in a.keys(True, True)))
 
 
+# A diagnostic recipe behind a whole Fig. 6 run (about 70 s on a 2-core Xeon): with the slow tests.
+@pytest.mark.slow
 def test_a_finished_run_gives_every_start_its_distances_and_its_battles(tmp_path, capsys):
     starts = load_recipe("c3f_skirmish_starts")
     args = [*TINY, "--methods", "C3F", "--outdir", str(tmp_path)]

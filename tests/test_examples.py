@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -30,6 +32,8 @@ def test_dcg_climbing_game_demo_learns_the_optimum_and_shows_vdn_failing():
     assert vdn.groups() == ("2", "2")
 
 
+# A diagnostic (about 20 s on a 2-core Xeon): with the slow tests.
+@pytest.mark.slow
 def test_diagnose_dcg_tiny_run_prints_scores_and_overestimation(tmp_path):
     args = ["--task", "1x1", "--variants", "before,chosen", "--episodes", "20", "--eval-every", "10"]
     out = _run("diagnose_dcg.py", *args, "--max-steps", "20", "--hidden-size", "8", "--outdir", str(tmp_path))
@@ -44,6 +48,8 @@ def test_diagnose_dcg_tiny_run_prints_scores_and_overestimation(tmp_path):
     assert rows[0][1].split(" | ")[0] == rows[1][1].split(" | ")[0]
 
 
+# Two runs of the diagnostic (about 45 s on a 2-core Xeon): with the slow tests.
+@pytest.mark.slow
 def test_diagnose_dcg_scripted_worlds_change_the_data_not_the_init(tmp_path):
     common = [
         "--task",

@@ -36,6 +36,9 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+# The learning study is a diagnostic of the navigation tasks (about 60 s on a 2-core Xeon): with the
+# slow tests.
+@pytest.mark.slow
 def test_tiny_study_writes_report_csv_and_figures_and_resumes(tmp_path):
     result = _run(*TINY, "--outdir", str(tmp_path))
     assert result.returncode == 0, result.stderr[-3000:]
@@ -65,6 +68,8 @@ def test_tiny_study_writes_report_csv_and_figures_and_resumes(tmp_path):
     assert (tmp_path / "study.md").read_text() == md
 
 
+# The anchor runs of the learning study (about 20 s on a 2-core Xeon): with the slow tests.
+@pytest.mark.slow
 def test_tiny_anchor_run(tmp_path):
     # the anchor's batches are 16 worlds x 25 steps: evaluations every 16 episodes of 25 steps
     args = [

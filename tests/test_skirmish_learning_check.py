@@ -6,13 +6,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from recipe_modules import refusal
+from recipe_modules import load_recipe, refusal
 
 ROOT = Path(__file__).resolve().parents[1]
 # one gradient step per battle, not the default four: the mechanics, at a quarter of the cost
 TINY = [
-    *("--algorithms", "dicg", "--episodes", "8", "--eval-every", "4", "--eval-battles", "3"),
-    *("--hidden-size", "8", "--batch-episodes", "2", "--episodes-per-poll", "4", "--eps-anneal-steps", "200"),
+    *("--algorithms", "dicg", "--episodes", "4", "--eval-every", "2", "--eval-battles", "3"),
+    *("--hidden-size", "8", "--batch-episodes", "2", "--episodes-per-poll", "2", "--eps-anneal-steps", "200"),
     *("--updates-per-episode", "1"),
 ]
 
@@ -27,31 +27,34 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path):
+def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path, capsys):
     first = _run(*TINY, "--outdir", str(tmp_path))
     assert first.returncode == 0, first.stderr[-3000:]
     with open(tmp_path / "learning_check.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [(r["algorithm"], r["episode"]) for r in rows] == [("dicg", e) for e in ("0", "4", "8")]
+    assert [(r["algorithm"], r["episode"]) for r in rows] == [("dicg", e) for e in ("0", "2", "4")]
     assert all(0.0 <= float(r["win_rate"]) <= 1.0 for r in rows)
     table = (tmp_path / "learning_check.md").read_text()
     assert "attack-nearest" in table and "| dicg | 1 |" in table
-    again = _run(*TINY, "--outdir", str(tmp_path))  # every evaluation is loaded, nothing retrained
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "episode 4:" not in again.stdout
+    # a rerun (in-process: the first run was the user's) loads every evaluation, retrains nothing
+    load_recipe("skirmish_learning_check").main([*TINY, "--outdir", str(tmp_path)])
+    assert "episode 2:" not in capsys.readouterr().out
     assert (tmp_path / "learning_check.md").read_text() == table
 
 
+# Three runs of the recipe (about 2 min on a 2-core Xeon): with the slow tests. A trainer's exact resume
+# at another checkpoint interval stays in the default run (tests/meta/test_training.py).
+@pytest.mark.slow
 def test_how_often_a_run_is_checkpointed_changes_nothing(tmp_path):
     """A run resumed with another --checkpoint-every continues in the same run folder, and ends
     where an uninterrupted run with the default ends (resuming is exact)."""
     base = list(TINY)
-    base[base.index("--episodes") + 1] = "4"
+    base[base.index("--episodes") + 1] = "2"
     first = _run(*base, "--outdir", str(tmp_path / "a"))
     assert first.returncode == 0, first.stderr[-3000:]
-    resumed = _run(*TINY, "--checkpoint-every", "2", "--outdir", str(tmp_path / "a"))
+    resumed = _run(*TINY, "--checkpoint-every", "1", "--outdir", str(tmp_path / "a"))
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "episode 4:" not in resumed.stdout and "episode 8:" in resumed.stdout
+    assert "episode 2:" not in resumed.stdout and "episode 4:" in resumed.stdout
     straight = _run(*TINY, "--outdir", str(tmp_path / "b"))
     assert straight.returncode == 0, straight.stderr[-3000:]
     csv_a, csv_b = ((tmp_path / d / "learning_check.csv").read_text() for d in "ab")

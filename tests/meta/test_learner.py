@@ -332,7 +332,8 @@ def test_multitask_trains_one_network_jointly_on_all_sub_tasks_and_keeps_it():
     assert _equal(learner.meta_update([joint]), joint.params)  # no meta-update
 
 
-@pytest.mark.parametrize("use_workdir", [True, False])
+# with a workdir (checkpoints written by the workers): slow; the workers' equality stays in the default run
+@pytest.mark.parametrize("use_workdir", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_meta_training_in_worker_processes_equals_in_process(tmp_path, use_workdir):
     here = _learner(_matrix2()).meta_train()
     workdir = tmp_path if use_workdir else None

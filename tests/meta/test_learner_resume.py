@@ -68,8 +68,9 @@ def _equal(a, b) -> bool:
     [
         # the second sub-task's run has begun; the first one is finished
         ("meta_train_1.pt", "meta_train_0.pt"),
-        # meta-testing has begun (its first checkpoint, episode 2, is before the evaluation at 4)
-        ("meta_test.pt", "meta_train_1.pt"),
+        # meta-testing has begun (its first checkpoint, episode 2, is before the evaluation at 4);
+        # about 35 s on a 2-core Xeon: slow (the kill in meta-training above stays in the default run)
+        pytest.param("meta_test.pt", "meta_train_1.pt", marks=pytest.mark.slow),
     ],
 )
 def test_killed_meta_learner_resumes_bit_identical(tmp_path, kill_when, finished):

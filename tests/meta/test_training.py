@@ -283,12 +283,13 @@ def test_checkpoint_is_atomic_and_loads_weights_only(tmp_path):
 def test_resume_in_process_matches_uninterrupted(tmp_path):
     path = tmp_path / "run.pt"
     full = SubTaskTrainer(_nav(), _dcg(), _config(), episodes=9, seed=2).run()
-    # stop after 4 episodes (checkpoint at 4), then continue to 9 from the checkpoint
+    # stop after 4 episodes (checkpoint at 4), then continue to 9 from the checkpoint, checkpointing
+    # at another interval: how often a run is checkpointed is not part of what it computes
     SubTaskTrainer(
         _nav(), _dcg(), _config(), episodes=4, seed=2, checkpoint_path=path, checkpoint_every=4
     ).run()
     resumed = SubTaskTrainer(
-        _nav(), _dcg(), _config(), episodes=9, seed=2, checkpoint_path=path, checkpoint_every=4
+        _nav(), _dcg(), _config(), episodes=9, seed=2, checkpoint_path=path, checkpoint_every=3
     ).run()
     assert params_equal(full.params, resumed.params)
     assert full.episode_returns == resumed.episode_returns
@@ -527,6 +528,9 @@ def _python(script: Path, *args) -> subprocess.Popen:
     )
 
 
+# About 30 s on a 2-core Xeon: with the slow tests; a MetaLearner killed in the middle of a trainer's
+# run resumes bit-identically in tests/meta/test_learner_resume.py, in the default run.
+@pytest.mark.slow
 def test_killed_subprocess_resumes_bit_identical(tmp_path):
     episodes = 40
     script = tmp_path / "train.py"
