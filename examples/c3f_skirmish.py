@@ -49,7 +49,8 @@ Outputs, under ``--outdir``:
   sequence and method, mean [95 % CI over seeds], with the frames each method trained on before
   and during fine-tuning;
 * ``runs/<hash>/<sequence>/<algorithm>/seed<s>/``: the meta-learners' checkpoints and CSV logs,
-  and each method's evaluations (``<method>_fig6.json``); the anchor's evaluations in
+  and each method's evaluations (``<method>_fig6.json``; a role-based method's also lists the
+  actions in none of its roles at the last evaluation, which ``table.md`` names); the anchor's evaluations in
   ``runs/anchor-<hash>/<sequence>/seed<s>.json`` (each hash over the settings its runs depend
   on). A rerun with the same settings resumes (finished jobs are read back; a killed run
   continues from its last checkpoint); adding methods, sequences, seeds or the anchor reuses what
@@ -100,6 +101,7 @@ from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_outcomes, train_anchor  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
+from c3f.envs.skirmish.core import action_name  # noqa: E402
 from c3f.envs.skirmish.policies import scripted_references  # noqa: E402
 from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
 from c3f.evaluation import bootstrap_ci  # noqa: E402
@@ -107,7 +109,7 @@ from c3f.grid import exit_cleanly_on_stop, run_grid  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.learner import META_TARGETS  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
-from c3f.modules.rode import ROLE_SPACE_RULES  # noqa: E402
+from c3f.modules.rode import ROLE_SPACE_RULES, actions_in_no_role  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
 from c3f.recipes import (  # noqa: E402
     parse_recipe_config,
@@ -496,7 +498,15 @@ def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
     learner = make_learner(cfg, sequence, seed, method.algorithm)
     path = learner.workdir / f"{label}_fig6.json"
     if path.exists():
-        return json.loads(path.read_text())
+        out = json.loads(path.read_text())
+        if method.algorithm != "rode" or "actions_in_no_role" in out:
+            return out
+        # a RODE run finished before its evaluations listed them: read its roles back once
+        out["actions_in_no_role"] = _actions_in_no_role(
+            method.make_protocol().run(learner).test.eval_params[-1]
+        )
+        _save_json(out, path)
+        return out
     result = method.make_protocol().run(learner)
     test = result.test
     lengths = np.cumsum([0.0, *(m["length"] for m in test.episode_metrics)])
@@ -515,8 +525,41 @@ def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
         "untrained": evaluate_params(cfg, algorithm, learner.initial_params(), learner.test_task),
         "pretrain_frames": float(sum(m["length"] for r in result.train_results for m in r.episode_metrics)),
     }
+    if method.algorithm == "rode":
+        out["actions_in_no_role"] = _actions_in_no_role(test.eval_params[-1])
     _save_json(out, path)
     return out
+
+
+def _actions_in_no_role(params) -> list[int]:
+    """RODE's actions that none of its roles may take, in the parameters ``params`` (their
+    ``agents`` buffers): a greedy team never takes them (see ``actions_in_no_role``)."""
+    return actions_in_no_role(params.get(("agents", "role_spaces")), params.get(("agents", "role_active")))
+
+
+def role_coverage_lines(cfg: Config, runs: dict) -> list[str]:
+    """``table.md``'s lines on the actions each role-based run's roles leave out at its last
+    evaluation (none when no run lists them)."""
+    lines = []
+    for sequence in sequence_list(cfg):
+        for label in method_list(cfg):
+            per_seed = [(s, runs[(sequence, label, s)].get("actions_in_no_role")) for s in seed_list(cfg)]
+            if all(actions is None for _, actions in per_seed):
+                continue
+            cells = [
+                f"seed {s}: " + (", ".join(f"{action_name(a)} ({a})" for a in actions) if actions else "none")
+                for s, actions in per_seed
+                if actions is not None
+            ]
+            lines.append(f"- {sequence}, {label}: " + "; ".join(cells) + ".")
+    if not lines:
+        return []
+    return [
+        "",
+        "Actions in none of the roles at the last evaluation (a greedy team never takes them):",
+        "",
+        *lines,
+    ]
 
 
 def run_anchor(cfg: Config, sequence: str, seed: int) -> dict:
@@ -624,6 +667,7 @@ def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
     lines += [
         "",
         "Scripted on the same battles: " + ", ".join(f"{k} {v['win']:.2f}" for k, v in ref.items()) + ".",
+        *role_coverage_lines(cfg, runs),
     ]
     failed = [row["method"] for row in check if row["learned"] is False]
     lines.append("")

@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 from recipe_modules import load_recipe, refusal
 
+from c3f.modules.rode import actions_in_no_role
+
 ROOT = Path(__file__).resolve().parents[1]
 recipe = load_recipe("c3f_skirmish")
 
@@ -46,7 +48,7 @@ def tiny_run(tmp_path_factory):
     return args, outdir
 
 
-def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run):
+def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run, capsys):
     args, tmp_path = tiny_run
     with open(tmp_path / "fig6.csv") as f:
         rows = list(csv.DictReader(f))
@@ -82,10 +84,11 @@ def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run):
     again = recipe.evaluate_params(cfg, learner.fine_tune_algorithm, test.eval_params[-1], learner.test_task)
     assert {**saved["evals"][-1], **again} == saved["evals"][-1]
 
-    # a rerun reads every finished job back: nothing trains, the same table comes out
-    rerun = _run(*args, timeout=120)
-    assert rerun.returncode == 0, rerun.stderr[-3000:]
-    assert "transfer" not in rerun.stderr  # no progress bar: no training phase ran
+    # a rerun (in-process: a user's run is the fixture's) reads every finished job back: nothing
+    # trains, the same table comes out
+    capsys.readouterr()
+    recipe.main(args)
+    assert "transfer" not in capsys.readouterr().err  # no progress bar: no training phase ran
     assert (tmp_path / "table.md").read_text() == table
 
 
@@ -96,7 +99,9 @@ def _outputs(outdir: Path) -> tuple[str, str]:
 @pytest.mark.parametrize(
     "flags",
     [
-        ("--jobs", "2"),
+        # about 50 s on a 2-core Xeon: slow, as the navigation recipe's; the grid's worker processes
+        # give one process's results in tests/test_grid.py, in the default run
+        pytest.param(("--jobs", "2"), marks=pytest.mark.slow),
         pytest.param(("--jobs", "2", "--backend", "ray"), marks=pytest.mark.slow, id="ray"),
     ],
     ids=lambda f: " ".join(f),
@@ -308,6 +313,9 @@ def test_runs_checkpoint_at_every_evaluation_unless_told_otherwise():
     assert recipe.run_dir(default) == recipe.run_dir(told)
 
 
+# About 50 s on a 2-core Xeon: with the slow tests; the grid's stop at checkpoints is the same code as
+# the navigation recipe's, whose SIGTERM test (tests/test_kills.py) is in the default run.
+@pytest.mark.slow
 def test_sigterm_stops_cleanly_and_the_rerun_gives_the_uninterrupted_outputs(tiny_run, tmp_path):
     args, single = tiny_run
     args = [*args[:-1], str(tmp_path)]
@@ -368,3 +376,59 @@ def test_an_unknown_role_space_rule_is_refused_naming_the_flag(capsys):
     with pytest.raises(SystemExit):
         recipe.parse_config(["--rode-role-space-rule", "roles"])
     assert "--rode-role-space-rule 'roles'; expected one of ['smac', 'clusters']" in capsys.readouterr().err
+
+
+def test_the_table_names_the_actions_in_no_role_per_run():
+    cfg = recipe.parse_config(["--seeds", "0,1,2", "--methods", "QMIX,RODE", "--no-anchor"])
+    runs = {(recipe.EASIEST, "QMIX", s): _arm(0.5) for s in range(3)}
+    for seed, actions in ((0, [8]), (1, []), (2, None)):  # seed 2: a run from before the list
+        runs[(recipe.EASIEST, "RODE", seed)] = {
+            **_arm(0.0),
+            **({} if actions is None else {"actions_in_no_role": actions}),
+        }
+    lines = recipe.role_coverage_lines(cfg, runs)
+    assert lines[-1] == f"- {recipe.EASIEST}, RODE: seed 0: attack enemy 2 (8); seed 1: none."
+    assert len([line for line in lines if line.startswith("- ")]) == 1  # QMIX has no roles
+    assert recipe.role_coverage_lines(recipe.parse_config(["--methods", "QMIX", "--no-anchor"]), runs) == []
+
+
+def test_the_actions_in_no_role_are_read_from_rodes_parameters():
+    cfg = recipe.parse_config(["--hidden-size", "8"])
+    env = recipe.make_sequence(cfg, recipe.EASIEST).test_task.make_env()
+    params = recipe.make_method_algorithm(cfg, "rode").build(env).params.data
+    assert recipe._actions_in_no_role(params) == []  # before the clustering: every action in every role
+    agents = params.get("agents")
+    n_actions = agents.get("role_spaces").shape[1]
+    agents.get("role_spaces")[:3, -1] = 0.0  # the last attack in none of the three roles ...
+    agents.get("role_spaces")[3:, :] = 1.0  # ... but in the role slots no role fills
+    assert agents.get("role_active")[:4].tolist() == [1.0, 1.0, 1.0, 0.0]
+    assert recipe._actions_in_no_role(params) == [n_actions - 1]
+
+
+# A RODE run, twice (about 30 s on a 2-core Xeon): with the slow tests; the two tests above check
+# the listing and the table's lines in the default run.
+@pytest.mark.slow
+def test_rodes_evaluations_list_the_actions_in_no_role_and_a_rerun_lists_them_for_older_runs(
+    tmp_path, capsys
+):
+    """In-process (no subprocess's imports): RODE alone, clustering within its first battles."""
+    args = [*TINY, "--methods", "RODE", "--no-anchor", "--rode-role-update-steps", "20"]
+    args[args.index("--meta-test-episodes") + 1] = "2"  # evaluations at 0 and 2
+    args += ["--outdir", str(tmp_path)]
+    recipe.main(args)
+    cfg = recipe.parse_config(args)
+    learner = recipe.make_learner(cfg, recipe.EASIEST, 0, "rode")
+    last = recipe.METHODS["RODE"].make_protocol().run(learner).test.eval_params[-1]  # from the checkpoints
+    assert last["clustering", "clustered"] == 1
+    expected = actions_in_no_role(last["agents", "role_spaces"], last["agents", "role_active"])
+    path = learner.workdir / "RODE_fig6.json"
+    saved = json.loads(path.read_text())
+    assert saved["actions_in_no_role"] == expected
+    table = (tmp_path / "table.md").read_text()
+    assert recipe.role_coverage_lines(cfg, {(recipe.EASIEST, "RODE", 0): saved})[-1] in table
+    del saved["actions_in_no_role"]  # as a run finished before the evaluations listed them
+    path.write_text(json.dumps(saved))
+    capsys.readouterr()
+    recipe.main(args)
+    assert json.loads(path.read_text())["actions_in_no_role"] == expected
+    assert (tmp_path / "table.md").read_text() == table

@@ -38,6 +38,7 @@ __all__ = [
     "RODEAgents",
     "RoleActionValues",
     "RoleSelector",
+    "actions_in_no_role",
     "kmeans",
     "other_agents_actions",
     "role_action_spaces",
@@ -169,6 +170,26 @@ def role_action_spaces(labels: torch.Tensor, n_clusters: int, rule: str) -> torc
     while len(spaces) < 3:
         spaces.extend([s.clone() for s in spaces[:2]])
     return torch.stack(spaces)
+
+
+def actions_in_no_role(role_spaces: torch.Tensor, role_active: torch.Tensor) -> list[int]:
+    """The actions that no existing role may take, from :class:`RODEAgents`' ``role_spaces [R, A]``
+    and ``role_active [R]`` buffers (of a checkpoint, say). An agent's greedy action is always in
+    its role's space, so a greedy team never takes these actions: an enemy whose attack is among
+    them cannot be attacked (the "smac" rule drops the clusters of a single attack).
+
+    Examples:
+        >>> spaces = torch.tensor([[1.0, 1, 0, 0], [1, 0, 1, 0], [1, 1, 1, 1]])
+        >>> actions_in_no_role(spaces, torch.tensor([1.0, 1, 0]))  # the third role does not exist
+        [3]
+    """
+    if role_spaces.dim() != 2 or role_active.shape != role_spaces.shape[:1]:
+        raise ValueError(
+            f"role_spaces of shape {tuple(role_spaces.shape)} and role_active of shape "
+            f"{tuple(role_active.shape)}; expected [R, A] and [R]"
+        )
+    covered = (role_spaces[role_active > 0.5] > 0.5).any(0)
+    return [int(a) for a in torch.nonzero(~covered).flatten()]
 
 
 def _smac_spaces(clusters: list[torch.Tensor]) -> list[torch.Tensor]:

@@ -14,7 +14,7 @@ from c3f.algorithms import make_algorithm
 from c3f.envs import make_task
 from c3f.meta import PopulationTrainer, SubTaskTrainer, TrainerConfig
 from c3f.meta.training import make_target_updater
-from c3f.modules.rode import kmeans, other_agents_actions, role_action_spaces
+from c3f.modules.rode import actions_in_no_role, kmeans, other_agents_actions, role_action_spaces
 
 TASK = make_task("skirmish", "2s3z_vs_2s3z").replace_config(episode_limit=12)
 TRAINER = TrainerConfig(batch_episodes=2, buffer_episodes=8, episodes_per_poll=2, target_update="polyak")
@@ -81,6 +81,26 @@ def test_role_action_spaces_by_hand():
     assert role_action_spaces(torch.tensor([0, 0, 1, 1, 1, 1]), 2, "smac").int().tolist() == [[1] * 6] * 4
     with pytest.raises(ValueError, match="rule='kmeans'; expected one of"):
         role_action_spaces(labels, 4, "kmeans")
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_actions_in_no_role_against_a_loop_over_the_actions(seed):
+    g = torch.Generator().manual_seed(seed)
+    spaces = (torch.rand(5, 9, generator=g) < 0.3).float()
+    active = (torch.rand(5, generator=g) < 0.6).float()
+    expected = [a for a in range(9) if not any(spaces[r, a] == 1 and active[r] == 1 for r in range(5))]
+    assert actions_in_no_role(spaces, active) == expected
+
+
+def test_the_smac_rule_leaves_a_single_attack_in_no_role():
+    # the attack on enemy 2 (action 8) is a cluster of its own: the smac rule drops it, the plain
+    # clusters keep it
+    labels = torch.tensor([0, 0, 1, 1, 1, 1, 2, 2, 3, 2, 2])
+    for rule, uncovered in (("smac", [8]), ("clusters", [])):
+        spaces = role_action_spaces(labels, 4, rule)
+        assert actions_in_no_role(spaces, torch.ones(spaces.shape[0])) == uncovered, rule
+    with pytest.raises(ValueError, match=r"role_active of shape \(2,\); expected \[R, A\] and \[R\]"):
+        actions_in_no_role(torch.ones(3, 4), torch.ones(2))
 
 
 def test_other_agents_actions_in_slot_order():

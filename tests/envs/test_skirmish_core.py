@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from c3f.envs.skirmish.core import SkirmishCore, resolve_attacks
+from c3f.envs.skirmish.core import N_ACTIONS_NO_ATTACK, SkirmishCore, action_name, resolve_attacks
 from c3f.envs.skirmish.scenario import SkirmishScenario
 from c3f.envs.skirmish.units import STALKER, STEP_SECONDS, ZEALOT, hit_damage
 
@@ -323,6 +323,22 @@ def test_last_actions_in_observation_and_state():
     assert ally_block[8:].tolist() == [0, 0, 0, 0, 1, 0, 0]  # its last action, 4, one-hot
     last = core.state[0, -2 * 7 :].view(2, 7)
     assert last.argmax(-1).tolist() == [STOP, 4] and last.sum().item() == 2
+
+
+def test_action_names_say_what_the_actions_do():
+    """Each move's name is the way the unit goes; the attacks name their enemy slot."""
+    heading = {"north": (0, 1), "south": (0, -1), "east": (1, 0), "west": (-1, 0)}
+    for action in range(2, N_ACTIONS_NO_ATTACK):
+        core = duel_core(("stalker",), ("zealot",), ((16, 16),), ((28, 28),))
+        before = core.pos[0, 0].clone()
+        core.step(torch.tensor([[action]]))
+        moved = torch.sign(core.pos[0, 0] - before).tolist()
+        assert action_name(action) == "move " + next(k for k, v in heading.items() if list(v) == moved)
+    assert [action_name(a) for a in (0, 1, N_ACTIONS_NO_ATTACK, N_ACTIONS_NO_ATTACK + 4)] == [
+        *("no-op", "stop", "attack enemy 0", "attack enemy 4")
+    ]
+    with pytest.raises(ValueError, match="action=-1; expected an action index >= 0"):
+        action_name(-1)
 
 
 # ---------------------------------------------------------------------------- collisions

@@ -88,12 +88,29 @@ from c3f.envs.skirmish.units import (
     UNIT_TYPES,
 )
 
-__all__ = ["N_ACTIONS_NO_ATTACK", "SkirmishCore", "resolve_attacks", "spawn_grid"]
+__all__ = ["N_ACTIONS_NO_ATTACK", "SkirmishCore", "action_name", "resolve_attacks", "spawn_grid"]
 
 #: Actions 0..5: no-op, stop, move north, south, east, west; action 6 + i attacks enemy slot i.
 N_ACTIONS_NO_ATTACK = 6
 #: (dx, dy) of the moves north, south, east, west (actions 2..5).
 _MOVE_DIRS = ((0.0, 1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0))
+_ACTION_NAMES = ("no-op", "stop", "move north", "move south", "move east", "move west")
+
+
+def action_name(action: int) -> str:
+    """What the action index ``action`` of an allied unit does, in words.
+
+    Examples:
+        >>> action_name(1), action_name(5), action_name(N_ACTIONS_NO_ATTACK + 2)
+        ('stop', 'move west', 'attack enemy 2')
+    """
+    if action < 0:
+        raise ValueError(f"action={action}; expected an action index >= 0")
+    if action < N_ACTIONS_NO_ATTACK:
+        return _ACTION_NAMES[action]
+    return f"attack enemy {action - N_ACTIONS_NO_ATTACK}"
+
+
 #: The gap between neighbouring units of a spawn grid (smaclite's ``GROUP_BUFFER``), map units.
 _GRID_GAP = 0.05
 #: An attack-moving enemy ranks an ally that ordered an attack on it but is out of its scan range
