@@ -49,8 +49,9 @@ Outputs, under ``--outdir``:
   sequence and method, mean [95 % CI over seeds], with the frames each method trained on before
   and during fine-tuning;
 * ``runs/<hash>/<sequence>/<algorithm>/seed<s>/``: the meta-learners' checkpoints and CSV logs,
-  and each method's evaluations (``<method>_fig6.json``; a role-based method's also lists the
-  actions in none of its roles at the last evaluation, which ``table.md`` names); the anchor's evaluations in
+  and each method's evaluations (``<method>_fig6.json``; RODE's also say whether its roles were
+  clustered and list the actions in none of them at the last evaluation, which ``table.md``
+  names); the anchor's evaluations in
   ``runs/anchor-<hash>/<sequence>/seed<s>.json`` (each hash over the settings its runs depend
   on). A rerun with the same settings resumes (finished jobs are read back; a killed run
   continues from its last checkpoint); adding methods, sequences, seeds or the anchor reuses what
@@ -96,9 +97,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
 
 from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_outcomes, train_anchor  # noqa: E402
+from c3f.checkpoint import load_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.skirmish.core import action_name  # noqa: E402
@@ -499,13 +502,13 @@ def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
     path = learner.workdir / f"{label}_fig6.json"
     if path.exists():
         out = json.loads(path.read_text())
-        if method.algorithm != "rode" or "actions_in_no_role" in out:
-            return out
-        # a RODE run finished before its evaluations listed them: read its roles back once
-        out["actions_in_no_role"] = _actions_in_no_role(
-            method.make_protocol().run(learner).test.eval_params[-1]
-        )
-        _save_json(out, path)
+        if method.algorithm == "rode" and "roles_clustered" not in out:
+            # a RODE run finished before its evaluations listed its roles: read them back once from
+            # its saved evaluations (never by running the protocol, which would train if they are gone)
+            evals = load_checkpoint(learner.workdir / "checkpoints" / f"{method.protocol}_test_evals.pt")
+            if evals is not None:
+                out.update(role_coverage(TensorDict(evals["eval_params"][-1])))
+                _save_json(out, path)
         return out
     result = method.make_protocol().run(learner)
     test = result.test
@@ -526,15 +529,20 @@ def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
         "pretrain_frames": float(sum(m["length"] for r in result.train_results for m in r.episode_metrics)),
     }
     if method.algorithm == "rode":
-        out["actions_in_no_role"] = _actions_in_no_role(test.eval_params[-1])
+        out.update(role_coverage(test.eval_params[-1]))
     _save_json(out, path)
     return out
 
 
-def _actions_in_no_role(params) -> list[int]:
-    """RODE's actions that none of its roles may take, in the parameters ``params`` (their
-    ``agents`` buffers): a greedy team never takes them (see ``actions_in_no_role``)."""
-    return actions_in_no_role(params.get(("agents", "role_spaces")), params.get(("agents", "role_active")))
+def role_coverage(params) -> dict:
+    """``{"roles_clustered", "actions_in_no_role"}`` of RODE's parameters ``params`` (their
+    ``agents`` and ``clustering`` buffers): whether its roles were clustered, and the actions none
+    of them may take (see ``actions_in_no_role``; before the clustering every role has every action)."""
+    agents = params.get("agents")
+    return {
+        "roles_clustered": bool(params.get(("clustering", "clustered")) > 0.5),
+        "actions_in_no_role": actions_in_no_role(agents.get("role_spaces"), agents.get("role_active")),
+    }
 
 
 def role_coverage_lines(cfg: Config, runs: dict) -> list[str]:
@@ -543,23 +551,26 @@ def role_coverage_lines(cfg: Config, runs: dict) -> list[str]:
     lines = []
     for sequence in sequence_list(cfg):
         for label in method_list(cfg):
-            per_seed = [(s, runs[(sequence, label, s)].get("actions_in_no_role")) for s in seed_list(cfg)]
-            if all(actions is None for _, actions in per_seed):
-                continue
-            cells = [
-                f"seed {s}: " + (", ".join(f"{action_name(a)} ({a})" for a in actions) if actions else "none")
-                for s, actions in per_seed
-                if actions is not None
-            ]
-            lines.append(f"- {sequence}, {label}: " + "; ".join(cells) + ".")
+            arms = [(s, runs[(sequence, label, s)]) for s in seed_list(cfg)]
+            cells = [f"seed {s}: {_coverage_cell(arm)}" for s, arm in arms if "roles_clustered" in arm]
+            if cells:
+                lines.append(f"- {sequence}, {label}: " + "; ".join(cells) + ".")
     if not lines:
         return []
     return [
         "",
-        "Actions in none of the roles at the last evaluation (a greedy team never takes them):",
+        "Actions in none of the roles at the last evaluation (an agent's greedy action is in its role",
+        "unless the role allows none of its available actions):",
         "",
         *lines,
     ]
+
+
+def _coverage_cell(arm: dict) -> str:
+    if not arm["roles_clustered"]:
+        return "roles not clustered (every action in every role)"
+    actions = arm["actions_in_no_role"]
+    return ", ".join(f"{action_name(a)} ({a})" for a in actions) if actions else "none"
 
 
 def run_anchor(cfg: Config, sequence: str, seed: int) -> dict:

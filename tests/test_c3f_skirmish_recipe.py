@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from recipe_modules import load_recipe, refusal
 
+from c3f.checkpoint import read_checkpoint
 from c3f.modules.rode import actions_in_no_role
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +39,10 @@ def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     )
 
 
+def _mtimes(folder: Path) -> dict[Path, int]:
+    return {f: f.stat().st_mtime_ns for f in folder.rglob("*") if f.is_file()}
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """The tiny run in one process: its arguments, and its outdir (the evaluations of every job)."""
@@ -48,7 +53,8 @@ def tiny_run(tmp_path_factory):
     return args, outdir
 
 
-def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run, capsys):
+def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run, capsys, monkeypatch):
+    monkeypatch.setenv("RL_LOGGING_LEVEL", "WARNING")  # the in-process rerun sets it; restored afterwards
     args, tmp_path = tiny_run
     with open(tmp_path / "fig6.csv") as f:
         rows = list(csv.DictReader(f))
@@ -86,9 +92,11 @@ def test_tiny_run_writes_the_figure_the_table_and_resumes(tiny_run, capsys):
 
     # a rerun (in-process: a user's run is the fixture's) reads every finished job back: nothing
     # trains, the same table comes out
+    written = _mtimes(tmp_path / "runs")
     capsys.readouterr()
     recipe.main(args)
     assert "transfer" not in capsys.readouterr().err  # no progress bar: no training phase ran
+    assert _mtimes(tmp_path / "runs") == written  # no checkpoint, log or evaluation rewritten
     assert (tmp_path / "table.md").read_text() == table
 
 
@@ -99,8 +107,9 @@ def _outputs(outdir: Path) -> tuple[str, str]:
 @pytest.mark.parametrize(
     "flags",
     [
-        # about 50 s on a 2-core Xeon: slow, as the navigation recipe's; the grid's worker processes
-        # give one process's results in tests/test_grid.py, in the default run
+        # about 50 s on a 2-core Xeon: slow, as the navigation recipe's; worker processes give one
+        # process's results in tests/meta/test_learner.py (meta-training) and tests/test_grid.py (the
+        # grid's order), in the default run
         pytest.param(("--jobs", "2"), marks=pytest.mark.slow),
         pytest.param(("--jobs", "2", "--backend", "ray"), marks=pytest.mark.slow, id="ray"),
     ],
@@ -379,56 +388,80 @@ def test_an_unknown_role_space_rule_is_refused_naming_the_flag(capsys):
 
 
 def test_the_table_names_the_actions_in_no_role_per_run():
-    cfg = recipe.parse_config(["--seeds", "0,1,2", "--methods", "QMIX,RODE", "--no-anchor"])
-    runs = {(recipe.EASIEST, "QMIX", s): _arm(0.5) for s in range(3)}
-    for seed, actions in ((0, [8]), (1, []), (2, None)):  # seed 2: a run from before the list
-        runs[(recipe.EASIEST, "RODE", seed)] = {
-            **_arm(0.0),
-            **({} if actions is None else {"actions_in_no_role": actions}),
-        }
+    cfg = recipe.parse_config(["--seeds", "0,1,2,3", "--methods", "QMIX,RODE", "--no-anchor"])
+    runs = {(recipe.EASIEST, "QMIX", s): _arm(0.5) for s in range(4)}
+    coverage = [
+        {"roles_clustered": True, "actions_in_no_role": [8]},
+        {"roles_clustered": True, "actions_in_no_role": []},
+        {"roles_clustered": False, "actions_in_no_role": []},
+        {},  # a run from before the listing whose evaluations are gone: not known, not listed
+    ]
+    for seed, listed in enumerate(coverage):
+        runs[(recipe.EASIEST, "RODE", seed)] = {**_arm(0.0), **listed}
     lines = recipe.role_coverage_lines(cfg, runs)
-    assert lines[-1] == f"- {recipe.EASIEST}, RODE: seed 0: attack enemy 2 (8); seed 1: none."
+    assert lines[-1] == (
+        f"- {recipe.EASIEST}, RODE: seed 0: attack enemy 2 (8); seed 1: none; "
+        "seed 2: roles not clustered (every action in every role)."
+    )
     assert len([line for line in lines if line.startswith("- ")]) == 1  # QMIX has no roles
     assert recipe.role_coverage_lines(recipe.parse_config(["--methods", "QMIX", "--no-anchor"]), runs) == []
 
 
-def test_the_actions_in_no_role_are_read_from_rodes_parameters():
+def test_rodes_role_coverage_is_read_from_its_parameters():
     cfg = recipe.parse_config(["--hidden-size", "8"])
     env = recipe.make_sequence(cfg, recipe.EASIEST).test_task.make_env()
     params = recipe.make_method_algorithm(cfg, "rode").build(env).params.data
-    assert recipe._actions_in_no_role(params) == []  # before the clustering: every action in every role
+    # before the clustering every role holds every action
+    assert recipe.role_coverage(params) == {"roles_clustered": False, "actions_in_no_role": []}
+    params.get(("clustering", "clustered")).fill_(1.0)
     agents = params.get("agents")
     n_actions = agents.get("role_spaces").shape[1]
     agents.get("role_spaces")[:3, -1] = 0.0  # the last attack in none of the three roles ...
     agents.get("role_spaces")[3:, :] = 1.0  # ... but in the role slots no role fills
     assert agents.get("role_active")[:4].tolist() == [1.0, 1.0, 1.0, 0.0]
-    assert recipe._actions_in_no_role(params) == [n_actions - 1]
+    assert recipe.role_coverage(params) == {"roles_clustered": True, "actions_in_no_role": [n_actions - 1]}
 
 
-# A RODE run, twice (about 30 s on a 2-core Xeon): with the slow tests; the two tests above check
-# the listing and the table's lines in the default run.
+# A RODE run and two readbacks (about 35 s on a 2-core Xeon): with the slow tests; the two tests
+# above check the coverage and the table's lines in the default run.
 @pytest.mark.slow
-def test_rodes_evaluations_list_the_actions_in_no_role_and_a_rerun_lists_them_for_older_runs(
-    tmp_path, capsys
+def test_rodes_evaluations_give_its_role_coverage_and_a_rerun_reads_it_for_older_runs(
+    tmp_path, capsys, monkeypatch
 ):
     """In-process (no subprocess's imports): RODE alone, clustering within its first battles."""
+    monkeypatch.setenv("RL_LOGGING_LEVEL", "WARNING")  # the recipe sets it; restored afterwards
     args = [*TINY, "--methods", "RODE", "--no-anchor", "--rode-role-update-steps", "20"]
     args[args.index("--meta-test-episodes") + 1] = "2"  # evaluations at 0 and 2
     args += ["--outdir", str(tmp_path)]
     recipe.main(args)
     cfg = recipe.parse_config(args)
     learner = recipe.make_learner(cfg, recipe.EASIEST, 0, "rode")
-    last = recipe.METHODS["RODE"].make_protocol().run(learner).test.eval_params[-1]  # from the checkpoints
-    assert last["clustering", "clustered"] == 1
-    expected = actions_in_no_role(last["agents", "role_spaces"], last["agents", "role_active"])
+    evals = read_checkpoint(learner.workdir / "checkpoints" / "transfer_test_evals.pt")
+    last = evals["eval_params"][-1]
+    assert last["clustering"]["clustered"] == 1
+    expected = actions_in_no_role(last["agents"]["role_spaces"], last["agents"]["role_active"])
     path = learner.workdir / "RODE_fig6.json"
     saved = json.loads(path.read_text())
-    assert saved["actions_in_no_role"] == expected
+    assert (saved["roles_clustered"], saved["actions_in_no_role"]) == (True, expected)
     table = (tmp_path / "table.md").read_text()
     assert recipe.role_coverage_lines(cfg, {(recipe.EASIEST, "RODE", 0): saved})[-1] in table
-    del saved["actions_in_no_role"]  # as a run finished before the evaluations listed them
-    path.write_text(json.dumps(saved))
+
+    # a run finished before the evaluations listed its roles: read back, nothing trained
+    older = {k: v for k, v in saved.items() if k not in ("roles_clustered", "actions_in_no_role")}
+    path.write_text(json.dumps(older))
+    checkpoints = _mtimes(learner.workdir / "checkpoints")
     capsys.readouterr()
     recipe.main(args)
-    assert json.loads(path.read_text())["actions_in_no_role"] == expected
+    assert "transfer" not in capsys.readouterr().err  # no progress bar: no training phase ran
+    assert _mtimes(learner.workdir / "checkpoints") == checkpoints
+    assert json.loads(path.read_text()) == saved
     assert (tmp_path / "table.md").read_text() == table
+
+    # ... and one whose evaluations are gone: its coverage is not known, and nothing trains
+    path.write_text(json.dumps(older))
+    for f in (learner.workdir / "checkpoints").glob("transfer_test*"):
+        f.unlink()
+    recipe.main(args)
+    assert "transfer" not in capsys.readouterr().err
+    assert json.loads(path.read_text()) == older
+    assert "Actions in none of the roles" not in (tmp_path / "table.md").read_text()

@@ -1,6 +1,7 @@
 """``examples/skirmish_learning_check.py``, tiny, in a subprocess: outputs, references, resume."""
 
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +28,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path, capsys):
+def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("RL_LOGGING_LEVEL", "WARNING")  # the in-process rerun sets it; restored afterwards
     first = _run(*TINY, "--outdir", str(tmp_path))
     assert first.returncode == 0, first.stderr[-3000:]
     with open(tmp_path / "learning_check.csv", newline="") as f:
@@ -38,7 +40,7 @@ def test_tiny_run_writes_the_table_and_a_rerun_loads_it(tmp_path, capsys):
     assert "attack-nearest" in table and "| dicg | 1 |" in table
     # a rerun (in-process: the first run was the user's) loads every evaluation, retrains nothing
     load_recipe("skirmish_learning_check").main([*TINY, "--outdir", str(tmp_path)])
-    assert "episode 2:" not in capsys.readouterr().out
+    assert re.search(r"episode \d+:", capsys.readouterr().out) is None  # no evaluation ran
     assert (tmp_path / "learning_check.md").read_text() == table
 
 

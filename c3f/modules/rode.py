@@ -174,9 +174,11 @@ def role_action_spaces(labels: torch.Tensor, n_clusters: int, rule: str) -> torc
 
 def actions_in_no_role(role_spaces: torch.Tensor, role_active: torch.Tensor) -> list[int]:
     """The actions that no existing role may take, from :class:`RODEAgents`' ``role_spaces [R, A]``
-    and ``role_active [R]`` buffers (of a checkpoint, say). An agent's greedy action is always in
-    its role's space, so a greedy team never takes these actions: an enemy whose attack is among
-    them cannot be attacked (the "smac" rule drops the clusters of a single attack).
+    and ``role_active [R]`` buffers (of a checkpoint, say). An agent's greedy action is in its
+    role's space unless that allows none of its available actions (see :class:`RoleActionValues`),
+    so a greedy agent takes these actions only then. A live agent can always stop, so in a role
+    that holds stop (under the "smac" rule, every role made from three or more actions) it never
+    attacks an enemy whose attack is among them (the rule drops the clusters of a single attack).
 
     Examples:
         >>> spaces = torch.tensor([[1.0, 1, 0, 0], [1, 0, 1, 0], [1, 1, 1, 1]])
