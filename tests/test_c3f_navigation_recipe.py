@@ -315,3 +315,17 @@ def test_the_meta_update_flags_reach_the_learner_and_name_their_own_runs():
     assert learner.algorithm.config.compile_max_plus and learner.fine_tune_algorithm.config.compile_max_plus
     assert not recipe.make_learner(base, 1, 0, "dcg").algorithm.config.compile_max_plus
     assert not hasattr(recipe.make_learner(compiled, 1, 0, "qmix").algorithm.config, "compile_max_plus")
+
+
+def test_a_population_flag_groups_the_seeds_into_jobs_and_folders(tmp_path):
+    """The wiring of --population without training (the slow test above trains one)."""
+    recipe = load_recipe("c3f_navigation")
+    argv = [*TINY, "--seeds", "3,5,7", "--methods", "C3F,QMIX-transfer", "--outdir", str(tmp_path)]
+    cfg = recipe.parse_config([*argv, "--population", "2"])
+    assert recipe.grid(cfg) == [(1, "dcg", (3, 5)), (1, "qmix", (3, 5)), (1, "dcg", (7,)), (1, "qmix", (7,))]
+    assert recipe.grid(recipe.parse_config(argv)) == [
+        (1, a, (s,)) for s in (3, 5, 7) for a in ("dcg", "qmix")
+    ]
+    population = recipe.make_population(cfg, 1, (3, 5), "dcg")
+    assert population.workdir == recipe.run_dir(cfg) / "seq1" / "dcg" / "population3-5"
+    assert population.seeds == [3, 5]

@@ -76,3 +76,12 @@ def test_how_often_a_run_is_checkpointed_changes_nothing(tmp_path):
 )
 def test_bad_flags_name_the_flag(args, message, capsys):
     assert message in refusal("skirmish_learning_check", args, capsys)
+
+
+def test_the_checkpoint_interval_is_not_part_of_the_run_folder():
+    """So that a run resumed with another --checkpoint-every continues in its folder (the slow test
+    above resumes one)."""
+    recipe = load_recipe("skirmish_learning_check")
+    base = recipe.run_dir(recipe.parse_config(TINY))
+    assert recipe.run_dir(recipe.parse_config([*TINY, "--checkpoint-every", "1"])) == base
+    assert recipe.run_dir(recipe.parse_config([*TINY, "--hidden-size", "16"])) != base
