@@ -101,7 +101,6 @@ from tensordict import TensorDict  # noqa: E402
 
 from c3f.algorithms import Algorithm, make_algorithm  # noqa: E402
 from c3f.anchors import VDNAnchorConfig, greedy_outcomes, train_anchor  # noqa: E402
-from c3f.checkpoint import load_checkpoint  # noqa: E402
 from c3f.console import quiet_third_party_logs  # noqa: E402
 from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.skirmish.core import action_name  # noqa: E402
@@ -110,7 +109,7 @@ from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
 from c3f.evaluation import bootstrap_ci  # noqa: E402
 from c3f.grid import exit_cleanly_on_stop, run_grid  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
-from c3f.meta.learner import META_TARGETS  # noqa: E402
+from c3f.meta.learner import META_TARGETS, saved_evaluations  # noqa: E402
 from c3f.meta.presets import skirmish_q_learning_settings, skirmish_trainer_config  # noqa: E402
 from c3f.modules.rode import ROLE_SPACE_RULES, actions_in_no_role  # noqa: E402
 from c3f.protocols import Method  # noqa: E402
@@ -505,7 +504,7 @@ def run_method(cfg: Config, sequence: str, seed: int, label: str) -> dict:
         if method.algorithm == "rode" and "roles_clustered" not in out:
             # a RODE run finished before its evaluations listed its roles: read them back once from
             # its saved evaluations (never by running the protocol, which would train if they are gone)
-            evals = load_checkpoint(learner.workdir / "checkpoints" / f"{method.protocol}_test_evals.pt")
+            evals = saved_evaluations(learner.workdir, method.make_protocol().test_phase)
             if evals is not None:
                 out.update(role_coverage(TensorDict(evals["eval_params"][-1])))
                 _save_json(out, path)

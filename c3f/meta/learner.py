@@ -66,6 +66,10 @@ __all__ = ["FineTuneResult", "MetaLearner", "MetaResult", "TransferResult"]
 _META_TRAIN, _META_UPDATE, _TEST, _EVAL, _TRANSFER, _JOINT, _INIT, _SCRATCH = range(8)
 
 
+#: The checkpoint names of the two fine-tunings :class:`MetaLearner` runs itself (C3F's meta-test
+#: and the sequential-transfer baseline's); a protocol names its own as its ``test_phase``.
+META_TEST, TRANSFER_TEST = "meta_test", "transfer_test"
+
 #: What the MAML losses of the meta-update bootstrap from (``MetaLearner(meta_targets=...)``).
 META_TARGETS = ("self", "sub-task")
 
@@ -143,6 +147,13 @@ def evaluation_stops(eval_every: int, episodes: int) -> list[int]:
     """The fine-tuning episode counts after which the greedy policy is evaluated: every
     ``eval_every`` episodes and at the end."""
     return [*range(eval_every, episodes, eval_every), episodes]
+
+
+def saved_evaluations(workdir: Path | None, name: str) -> dict | None:
+    """The evaluations the fine-tuning ``name`` (``meta_test``, ``transfer_test``, a protocol's
+    :attr:`~c3f.protocols.Protocol.test_phase`) saved under ``workdir`` so far: ``{"eval_at",
+    "eval_returns_all", "eval_params"}``; None without a workdir or before its first evaluation."""
+    return None if workdir is None else load_checkpoint(workdir / "checkpoints" / f"{name}_evals.pt")
 
 
 def fine_tune_files(stack: contextlib.ExitStack, path: Path | None, name: str) -> tuple[Path, Path, Any]:
@@ -785,7 +796,7 @@ class MetaLearner:
         Returns:
             The :class:`FineTuneResult` (``eval_at[0] == 0``: ``meta_params`` before fine-tuning).
         """
-        return self.fine_tune(meta_params, "meta_test")
+        return self.fine_tune(meta_params, META_TEST)
 
     # -- baseline and the whole protocol ----------------------------------------------------------
     def sequential_transfer(self) -> TransferResult:
@@ -807,7 +818,7 @@ class MetaLearner:
                 self._log_run("transfer_train", f"task{i}/", result)
                 results.append(result)
                 init = result.params
-            return TransferResult(results, self.fine_tune(init, "transfer_test"))
+            return TransferResult(results, self.fine_tune(init, TRANSFER_TEST))
         finally:
             self._finish_wandb()
 

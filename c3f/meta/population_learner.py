@@ -51,6 +51,8 @@ from c3f.meta.learner import (
     _META_TRAIN,
     _TEST,
     _TRANSFER,
+    META_TEST,
+    TRANSFER_TEST,
     FineTuneResult,
     MetaLearner,
     MetaResult,
@@ -332,14 +334,14 @@ class PopulationMetaLearner:
 
     def meta_test(self, meta_params: Sequence[TensorDictBase]) -> list[FineTuneResult]:
         """Fine-tunes each member's meta policy on the test task (:meth:`fine_tune`, ``meta_test``)."""
-        return self.fine_tune(meta_params, "meta_test")
+        return self.fine_tune(meta_params, META_TEST)
 
     # -- baseline and the whole protocol ----------------------------------------------------------
     def sequential_transfer(self) -> list[TransferResult]:
         """Each member's :meth:`~c3f.meta.MetaLearner.sequential_transfer`: the chain of
         meta-training tasks (the first run from each member's own random init), then fine-tuning."""
         per_task = self._sub_task_runs("transfer", "transfer_train", _TRANSFER, None, chain=True)
-        tests = self.fine_tune([r.params for r in per_task[-1]], "transfer_test")
+        tests = self.fine_tune([r.params for r in per_task[-1]], TRANSFER_TEST)
         return [TransferResult([runs[s] for runs in per_task], test) for s, test in enumerate(tests)]
 
     def run(self) -> list[MetaResult]:

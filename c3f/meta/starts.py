@@ -44,7 +44,7 @@ from tensordict import TensorDict
 
 from c3f._checks import positive_int
 from c3f.checkpoint import read_checkpoint
-from c3f.meta.learner import META_TARGETS, MetaLearner
+from c3f.meta.learner import META_TARGETS, MetaLearner, saved_evaluations
 from c3f.meta.maml import MetaRates, distance_by_group, parameter_group_map
 
 ALGORITHM = "dcg"  # C3F and DCG-transfer share a learner (and its run folder)
@@ -67,8 +67,7 @@ def finished_params(learner: MetaLearner, name: str) -> TensorDict | None:
 def fine_tune_start(learner: MetaLearner, name: str) -> TensorDict | None:
     """The parameters the fine-tuning ``name`` (``meta_test``, ``transfer_test``) started from,
     None before its first evaluation."""
-    path = learner.workdir / "checkpoints" / f"{name}_evals.pt"
-    evals = read_checkpoint(path) if path.exists() else None
+    evals = saved_evaluations(learner.workdir, name)
     return None if not evals else TensorDict(evals["eval_params"][0], [])
 
 

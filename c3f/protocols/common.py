@@ -56,6 +56,13 @@ class Protocol(abc.ABC):
         """The name of this configuration of the protocol (its result's ``protocol``)."""
         return self.name
 
+    @property
+    @abc.abstractmethod
+    def test_phase(self) -> str:
+        """The checkpoint name of this protocol's fine-tuning (``<test_phase>.pt`` and
+        ``<test_phase>_evals.pt`` under the learner's ``checkpoints/``; see
+        :func:`~c3f.meta.learner.saved_evaluations`)."""
+
     @abc.abstractmethod
     def run(self, learner: MetaLearner) -> ProtocolResult:
         """Runs the protocol (resuming what ``learner.workdir`` holds)."""

@@ -4,7 +4,7 @@ four (same checkpoints)."""
 
 from __future__ import annotations
 
-from c3f.meta.learner import MetaLearner
+from c3f.meta.learner import META_TEST, MetaLearner
 from c3f.meta.maml import MetaMode
 from c3f.meta.population_learner import PopulationMetaLearner
 from c3f.protocols.common import Protocol, ProtocolResult
@@ -38,19 +38,19 @@ class MetaLearning(Protocol):
         return f"MetaLearning(mode={self.mode.value!r})"
 
     @property
-    def _test_name(self) -> str:
+    def test_phase(self) -> str:
         # MAML's fine-tuning keeps MetaLearner.run's checkpoint name; the ablations get their own.
-        return "meta_test" if self.mode is MetaMode.MAML else f"meta_test_{self.mode.value}"
+        return META_TEST if self.mode is MetaMode.MAML else f"{META_TEST}_{self.mode.value}"
 
     def run(self, learner: MetaLearner) -> ProtocolResult:
         learner.check_meta_batches(self.mode)  # before hours of meta-training, not after
         results = learner.meta_train(joint=False)
         theta = learner.meta_update(results, mode=self.mode)
-        return ProtocolResult(self.label, results, theta, learner.fine_tune(theta, self._test_name))
+        return ProtocolResult(self.label, results, theta, learner.fine_tune(theta, self.test_phase))
 
     def run_population(self, population: PopulationMetaLearner) -> list[ProtocolResult]:
         population.check_meta_batches(self.mode)
         results = population.meta_train(joint=False)
         thetas = population.meta_update(results, mode=self.mode)  # each member's own meta-update
-        tests = population.fine_tune(thetas, self._test_name)
+        tests = population.fine_tune(thetas, self.test_phase)
         return [ProtocolResult(self.label, *member) for member in zip(results, thetas, tests, strict=True)]

@@ -14,14 +14,15 @@ class FromScratch(Protocol):
     """A random init of the learner's seed (not the meta-training runs' common init), fine-tuned."""
 
     name = "scratch"
+    test_phase = "scratch_test"
 
     def run(self, learner: MetaLearner) -> ProtocolResult:
         start = learner.initial_params(scratch=True)
-        return ProtocolResult(self.label, [], start, learner.fine_tune(start, "scratch_test"))
+        return ProtocolResult(self.label, [], start, learner.fine_tune(start, self.test_phase))
 
     def run_population(self, population: PopulationMetaLearner) -> list[ProtocolResult]:
         starts = population.initial_params(scratch=True)
-        tests = population.fine_tune(starts, "scratch_test")
+        tests = population.fine_tune(starts, self.test_phase)
         return [
             ProtocolResult(self.label, [], start, test) for start, test in zip(starts, tests, strict=True)
         ]

@@ -3,7 +3,7 @@ turn, each run starting from the last one's parameters, then fine-tuned on the m
 
 from __future__ import annotations
 
-from c3f.meta.learner import MetaLearner
+from c3f.meta.learner import TRANSFER_TEST, MetaLearner
 from c3f.meta.population_learner import PopulationMetaLearner
 from c3f.protocols.common import Protocol, ProtocolResult
 
@@ -14,6 +14,7 @@ class SequentialTransfer(Protocol):
     """DCG-transfer, QMIX-transfer, ...: :meth:`~c3f.meta.MetaLearner.sequential_transfer`."""
 
     name = "transfer"
+    test_phase = TRANSFER_TEST  # the learner's sequential_transfer names it
 
     def run(self, learner: MetaLearner) -> ProtocolResult:
         out = learner.sequential_transfer()

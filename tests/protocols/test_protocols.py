@@ -3,10 +3,12 @@ one-step climbing game with tiny budgets."""
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from c3f.algorithms import make_algorithm
 from c3f.envs import task_sequence
 from c3f.meta import MetaLearner, MetaRates, TrainerConfig
+from c3f.meta.learner import saved_evaluations
 from c3f.protocols import (
     PROTOCOLS,
     FromScratch,
@@ -98,6 +100,27 @@ def test_every_protocol_runs_with_qmix(name):
     assert out.test.eval_at == [0, 2, 4]
     assert any(k[0] == "mixer" for k in out.start_params.keys(True, True))
     assert all(torch.isfinite(torch.tensor(r)).all() for r in out.test.eval_returns_all)
+
+
+@pytest.mark.parametrize(
+    "protocol",
+    [MetaLearning(m) for m in ("maml", "reptile")]
+    + [make_protocol(n) for n in sorted(PROTOCOLS) if n != "c3f"],
+)
+def test_test_phase_names_the_evaluations_the_run_saved(protocol, tmp_path):
+    # what a reader of a finished run (the skirmish recipe's role readback) finds by the name alone
+    out = protocol.run(learner(workdir=tmp_path))
+    saved = saved_evaluations(tmp_path, protocol.test_phase)
+    assert saved is not None and saved["eval_at"] == out.test.eval_at
+    assert all(
+        params_equal(TensorDict(a), b)
+        for a, b in zip(saved["eval_params"], out.test.eval_params, strict=True)
+    )
+    assert (tmp_path / "checkpoints" / f"{protocol.test_phase}.pt").exists()
+    assert (
+        saved_evaluations(tmp_path, "no_such_phase") is None
+        and saved_evaluations(None, protocol.test_phase) is None
+    )
 
 
 def test_bad_input():
