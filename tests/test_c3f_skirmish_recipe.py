@@ -436,6 +436,7 @@ def test_rodes_evaluations_give_its_role_coverage_and_a_rerun_reads_it_for_older
     recipe.main(args)
     cfg = recipe.parse_config(args)
     learner = recipe.make_learner(cfg, recipe.EASIEST, 0, "rode")
+    # the file spelled out, not through saved_evaluations: the layout on disk is what older runs have
     evals = read_checkpoint(learner.workdir / "checkpoints" / "transfer_test_evals.pt")
     last = evals["eval_params"][-1]
     assert last["clustering"]["clustered"] == 1

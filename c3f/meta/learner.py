@@ -149,16 +149,31 @@ def evaluation_stops(eval_every: int, episodes: int) -> list[int]:
     return [*range(eval_every, episodes, eval_every), episodes]
 
 
+def evaluations_file_name(name: str) -> str:
+    """The file beside the fine-tuning checkpoint ``<name>.pt`` that holds its evaluations."""
+    return f"{name}_evals.pt"
+
+
 def saved_evaluations(workdir: Path | None, name: str) -> dict | None:
     """The evaluations the fine-tuning ``name`` (``meta_test``, ``transfer_test``, a protocol's
-    :attr:`~c3f.protocols.Protocol.test_phase`) saved under ``workdir`` so far: ``{"eval_at",
-    "eval_returns_all", "eval_params"}``; None without a workdir or before its first evaluation."""
-    return None if workdir is None else load_checkpoint(workdir / "checkpoints" / f"{name}_evals.pt")
+    :attr:`~c3f.protocols.Protocol.test_phase`) saved under ``workdir`` so far (its backup if the
+    file cannot be used): a :class:`MetaLearner`'s ``{"eval_at", "eval_returns_all",
+    "eval_params"}``, a :class:`~c3f.meta.PopulationMetaLearner`'s ``{"seeds", "eval_at",
+    "members"}``. None without a workdir, before the first evaluation, or when the evaluations are
+    gone (even if the checkpoint is there: resuming that fine-tuning refuses, see
+    :func:`fine_tune_files`).
+
+    Raises:
+        CheckpointError: neither the file nor its backup can be read.
+    """
+    if workdir is None:
+        return None
+    return load_checkpoint(workdir / "checkpoints" / evaluations_file_name(name))
 
 
 def fine_tune_files(stack: contextlib.ExitStack, path: Path | None, name: str) -> tuple[Path, Path, Any]:
     """The fine-tuning checkpoint ``path`` (None: one in a temporary directory that ``stack``
-    removes), the file of its evaluations (``<name>_evals.pt`` beside it) and the evaluations saved
+    removes), the file of its evaluations (:func:`evaluations_file_name` beside it) and the evaluations saved
     there so far (None: none yet).
 
     Raises:
@@ -168,7 +183,7 @@ def fine_tune_files(stack: contextlib.ExitStack, path: Path | None, name: str) -
     """
     if path is None:
         path = Path(stack.enter_context(tempfile.TemporaryDirectory())) / f"{name}.pt"
-    evals_path = path.with_name(f"{name}_evals.pt")
+    evals_path = path.with_name(evaluations_file_name(name))
     evals = load_checkpoint(evals_path)
     if evals is None and (path.exists() or backup_path(path).exists()):
         raise CheckpointError(

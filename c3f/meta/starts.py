@@ -44,7 +44,7 @@ from tensordict import TensorDict
 
 from c3f._checks import positive_int
 from c3f.checkpoint import read_checkpoint
-from c3f.meta.learner import META_TARGETS, MetaLearner, saved_evaluations
+from c3f.meta.learner import META_TARGETS, META_TEST, MetaLearner, saved_evaluations
 from c3f.meta.maml import MetaRates, distance_by_group, parameter_group_map
 
 ALGORITHM = "dcg"  # C3F and DCG-transfer share a learner (and its run folder)
@@ -113,7 +113,7 @@ def start_table(
         keys = theta_0.keys(True, True)
         mean = TensorDict({k: torch.stack([p.get(k) for p in c3f_runs]).mean(0) for k in keys}, [])
     networks.append(("their mean", mean, theta_0, ""))
-    meta = fine_tune_start(learner, "meta_test")
+    meta = fine_tune_start(learner, META_TEST)
     from_mean = "" if meta is None or mean is None else f"{distance(meta, mean):.4g}"
     networks.append(("C3F meta policy", meta, theta_0, from_mean))
     td_batches = []

@@ -102,25 +102,26 @@ def test_every_protocol_runs_with_qmix(name):
     assert all(torch.isfinite(torch.tensor(r)).all() for r in out.test.eval_returns_all)
 
 
-@pytest.mark.parametrize(
-    "protocol",
-    [MetaLearning(m) for m in ("maml", "reptile")]
-    + [make_protocol(n) for n in sorted(PROTOCOLS) if n != "c3f"],
-)
+PHASE_PROTOCOLS = [MetaLearning(m) for m in ("maml", "reptile")] + [
+    make_protocol(n) for n in sorted(PROTOCOLS) if n != "c3f"
+]
+
+
+@pytest.mark.parametrize("protocol", PHASE_PROTOCOLS, ids=[p.label for p in PHASE_PROTOCOLS])
 def test_test_phase_names_the_evaluations_the_run_saved(protocol, tmp_path):
     # what a reader of a finished run (the skirmish recipe's role readback) finds by the name alone
     out = protocol.run(learner(workdir=tmp_path))
     saved = saved_evaluations(tmp_path, protocol.test_phase)
-    assert saved is not None and saved["eval_at"] == out.test.eval_at
-    assert all(
-        params_equal(TensorDict(a), b)
-        for a, b in zip(saved["eval_params"], out.test.eval_params, strict=True)
-    )
+    assert saved is not None
+    assert saved["eval_at"] == out.test.eval_at
+    for stored, params in zip(saved["eval_params"], out.test.eval_params, strict=True):
+        assert params_equal(TensorDict(stored), params)
     assert (tmp_path / "checkpoints" / f"{protocol.test_phase}.pt").exists()
-    assert (
-        saved_evaluations(tmp_path, "no_such_phase") is None
-        and saved_evaluations(None, protocol.test_phase) is None
-    )
+
+
+def test_saved_evaluations_of_no_run_are_none(tmp_path):
+    assert saved_evaluations(tmp_path, "meta_test") is None  # nothing saved there
+    assert saved_evaluations(None, "meta_test") is None  # no workdir
 
 
 def test_bad_input():
