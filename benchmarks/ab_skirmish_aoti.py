@@ -1,76 +1,111 @@
-"""Where a compiled skirmish step at one battle spends its time: the generated code, or the call around it.
+"""The skirmish step at one battle, built ahead of time (``compile="aot"``) against ``torch.compile``.
 
-The question this answers: at B = 1 the compiled core (``SkirmishCore(compile=True)``, one
-``torch.compile`` graph per step) stays below the 2,000 env-steps/s goal of issue 12. If the time
-were dynamo's frame entry, its guards and AOTAutograd's runtime wrapper, an ahead-of-time build of
-the same step (``torch.export`` + AOTInductor: a C++ library called with a flat list of tensors)
-would remove it. Three arms, on the same battles, in interleaved rounds:
+At B = 1 the compiled core (``SkirmishCore(compile=True)``, one ``torch.compile`` graph per step)
+spends about half its step in the Python around its generated code (dynamo's frame entry and
+guards, AOTAutograd's runtime wrapper, the write-back of the state). ``compile="aot"``
+(:mod:`c3f.envs.skirmish.aot`) exports the same step, builds it with AOTInductor and calls the
+library's flat entry. Arms, on the same scenario, in interleaved rounds (each arm first in turn):
 
-- ``torch.compile``: the core's own compiled ``_advance`` (what ``SkirmishCore(compile=True)`` runs);
-- ``AOTI``: the same step exported and built by AOTInductor, its state passed in and written back;
-- ``AOTI loader``: that library's own entry (``loader.run``, a flat list of tensors in and out;
-  internal to torch), the state written back;
-- ``AOTI kernel``: ``loader.run`` on a fixed state: the generated code alone, no Python around it
-  (a lower bound of any wrapper).
+- ``core, torch.compile`` / ``core, aot``: ``SkirmishCore.step`` (the action check included);
+- ``env, torch.compile`` / ``env, aot``: the TorchRL env, ``SkirmishEnv.step_and_maybe_reset``
+  (what a collector calls), on those cores;
+- ``aot generated code``: the built library on a fixed state, no Python around it (a lower bound
+  of any wrapper of this build).
 
-Each step arm includes a cheap valid policy and the resets of finished battles.
+Every step arm includes a cheap valid policy (each unit's highest available action: attack an
+enemy in range, else move west; no-op when dead: the graph has no data-dependent branch, so its
+cost does not depend on the actions) and the resets of finished battles. After the rounds, a
+cProfile of the ``core, torch.compile`` arm gives the time of that core's own generated call
+(``inductor_entry_cpp``), the counterpart of the last arm. First, the two cores are checked equal
+over ``--check-steps`` steps (every tensor, bit for bit), or the benchmark stops.
 
-Before timing, the AOTI step is checked against the compiled core over ``--check-steps`` steps of
-random valid actions (every state tensor, reward and done flag). The AOTI build takes minutes
-(``--package`` reuses one built from the same ``core.py``).
+The build takes minutes once per setting and batch size (kept in ``c3f.envs.skirmish.aot.cache_dir()``;
+``--build-only`` builds and exits, so the build can run beside other work and the timing on a
+quiet machine).
 
 Usage::
 
-    python benchmarks/ab_skirmish_aoti.py --package /tmp/skirmish_step_b1.pt2
+    python benchmarks/ab_skirmish_aoti.py --build-only   # minutes, once
+    python benchmarks/ab_skirmish_aoti.py --rounds 16
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
+import cProfile
+import pstats
 import statistics
 import time
-from pathlib import Path
 
 import torch
 from common import machine_description
 
-from c3f.envs.skirmish import SkirmishScenario
+from c3f.envs.skirmish import SkirmishEnv, SkirmishScenario
 from c3f.envs.skirmish.core import SkirmishCore
 
-OUTPUTS = ("reward", "terminated", "truncated", "won")
+
+def highest_available(mask: torch.Tensor) -> torch.Tensor:
+    return (mask * torch.arange(mask.shape[-1])).argmax(-1)
 
 
-def state_names(core: SkirmishCore) -> list[str]:
-    """Every tensor the core holds (its battle state, the layouts it writes, its constants)."""
-    return [k for k, v in vars(core).items() if isinstance(v, torch.Tensor)]
+def core_round(core: SkirmishCore, n: int) -> float:
+    start = time.perf_counter()
+    for _ in range(n):
+        if core.done.all():
+            core.reset()
+        core.step(highest_available(core.action_mask))
+    return (time.perf_counter() - start) / n
 
 
-class FunctionalStep(torch.nn.Module):
-    """``SkirmishCore._advance`` as a function of the actions and the core's tensors, for export."""
-
-    def __init__(self, core: SkirmishCore) -> None:
-        super().__init__()
-        self.shell = copy.copy(core)
-        self.shell._skip_idle_ticks = False  # the eager shortcut branches on data; the compiled step does not
-        self.names = state_names(core)
-
-    def forward(self, actions: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        for k, v in zip(self.names, state, strict=True):
-            setattr(self.shell, k, v)
-        out = SkirmishCore._advance(self.shell, actions)
-        return tuple(out[k] for k in OUTPUTS) + tuple(getattr(self.shell, k) for k in self.names)
+def env_round(env: SkirmishEnv, state: dict, n: int) -> float:
+    td = state["td"]
+    start = time.perf_counter()
+    for _ in range(n):
+        td.set(("agents", "action"), highest_available(td.get(("agents", "action_mask"))))
+        _, td = env.step_and_maybe_reset(td)
+    state["td"] = td
+    return (time.perf_counter() - start) / n
 
 
-def build(core: SkirmishCore, package: Path):
-    if not package.exists():
-        actions = torch.ones(core.batch_size, core.n_allies, dtype=torch.long)
-        state = tuple(getattr(core, k) for k in state_names(core))
-        start = time.perf_counter()
-        program = torch.export.export(FunctionalStep(core), (actions, *state), strict=False)
-        torch._inductor.aoti_compile_and_package(program, package_path=str(package))
-        print(f"AOTI build: {time.perf_counter() - start:.0f} s -> {package}")
-    return torch._inductor.aoti_load_package(str(package))
+def generated_code_round(core: SkirmishCore, n: int) -> float:
+    step = core._advance  # the AOTStep: its library's flat entry on copies of one state
+    fixed = [highest_available(core.action_mask), *(getattr(core, k) for k in step.names)]
+    inputs = [[t.clone() for t in fixed] for _ in range(n)]  # the clones outside the clock
+    start = time.perf_counter()
+    for flat in inputs:
+        step._run(flat)
+    return (time.perf_counter() - start) / n
+
+
+def generated_call_us(run_arm, steps: int) -> float:
+    """us per step in the compiled graph's own C++ entry, from a cProfile of ``run_arm(steps)``."""
+    profile = cProfile.Profile()
+    profile.enable()
+    run_arm(steps)
+    profile.disable()
+    # a built-in's key is ("~", 0, "<built-in method ...inductor_entry_cpp>"); its stats' [2] is its own time
+    entry = [v[2] for k, v in pstats.Stats(profile).stats.items() if "inductor_entry_cpp" in k[2]]
+    return sum(entry) / steps * 1e6 if entry else float("nan")
+
+
+def check_equal(scenario: SkirmishScenario, steps: int) -> None:
+    ahead = SkirmishCore(scenario, seed=7, compile="aot")
+    compiled = SkirmishCore(scenario, seed=7, compile=True)
+    draw = torch.Generator().manual_seed(0)
+    for _ in range(steps):
+        actions = torch.multinomial(compiled.action_mask[0].float(), 1, generator=draw).T
+        a, c = ahead.step(actions), compiled.step(actions)
+        same = all(torch.equal(a[k], c[k]) for k in c) and all(
+            torch.equal(getattr(ahead, k), v)
+            for k, v in vars(compiled).items()
+            if isinstance(v, torch.Tensor)
+        )
+        if not same:
+            raise SystemExit("the aot core's step differs from the compiled core's: not the same step")
+        if compiled.done.all():
+            ahead.reset()
+            compiled.reset()
+    print(f"aot against torch.compile over {steps} steps of random valid actions: every tensor equal")
 
 
 def main() -> None:
@@ -78,7 +113,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--scenario", default="2s3z_vs_2s3z")
-    parser.add_argument("--package", type=Path, default=Path("/tmp/skirmish_step_b1.pt2"))
+    parser.add_argument("--build-only", action="store_true", help="build the step (if not kept) and exit")
     parser.add_argument("--rounds", type=int, default=8)
     parser.add_argument("--steps", type=int, default=300, help="steps per arm and round")
     parser.add_argument("--check-steps", type=int, default=300)
@@ -86,87 +121,38 @@ def main() -> None:
     torch.set_num_threads(1)
     print(machine_description())
     scenario = SkirmishScenario.from_name(args.scenario)
-    compiled = SkirmishCore(scenario, batch_size=1, compile=True, seed=0)
-    ahead = SkirmishCore(scenario, batch_size=1, compile=False, seed=0)
-    step_library = build(ahead, args.package)
-    names = state_names(ahead)
-
-    def aoti_step(core: SkirmishCore, actions: torch.Tensor) -> dict:
-        out = step_library(actions, *[getattr(core, k) for k in names])
-        for k, v in zip(names, out[len(OUTPUTS) :], strict=True):
-            setattr(core, k, v)
-        return dict(zip(OUTPUTS, out[: len(OUTPUTS)], strict=True))
-
-    def loader_step(core: SkirmishCore, actions: torch.Tensor) -> dict:
-        # the library's own entry, a flat list in and out: what a c3f AOT path would call
-        out = step_library.loader.run([actions, *(getattr(core, k) for k in names)])
-        for k, v in zip(names, out[len(OUTPUTS) :], strict=True):
-            setattr(core, k, v)
-        return dict(zip(OUTPUTS, out[: len(OUTPUTS)], strict=True))
-
-    draw = torch.Generator().manual_seed(0)
-
-    def random_valid(core: SkirmishCore) -> torch.Tensor:
-        return torch.multinomial(core.action_mask[0].float(), 1, generator=draw).reshape(1, -1)
-
-    worst = 0.0
-    for _ in range(args.check_steps):
-        actions = random_valid(compiled)
-        a, b = compiled._advance(actions), aoti_step(ahead, actions)
-        for k in names:
-            if not torch.equal(getattr(compiled, k), getattr(ahead, k)):
-                worst = max(
-                    worst, (getattr(compiled, k).double() - getattr(ahead, k).double()).abs().max().item()
-                )
-        if not all(torch.equal(a[k], b[k]) for k in OUTPUTS[1:]):
-            raise SystemExit("the AOTI step's done flags differ from the compiled core's")
-        worst = max(worst, (a["reward"] - b["reward"]).abs().max().item())
-        if compiled.done.all():
-            compiled.reset()
-            ahead.reset()
-    print(f"AOTI against torch.compile over {args.check_steps} steps: largest difference {worst:.3g}")
-
-    fixed = [getattr(ahead, k).clone() for k in names]
-    ones = torch.ones(1, ahead.n_allies, dtype=torch.long)
-
-    def kernel_round(n: int) -> float:
-        inputs = [[ones, *(t.clone() for t in fixed)] for _ in range(n)]  # clones outside the clock
-        start = time.perf_counter()
-        for x in inputs:
-            step_library.loader.run(x)
-        return (time.perf_counter() - start) / n
-
-    def step_round(core: SkirmishCore, step, n: int) -> float:
-        # The step's graph has no data-dependent branch, so its cost does not depend on the actions:
-        # a cheap valid policy (each unit's highest available action: attack an enemy in range, else
-        # move west; no-op when dead) keeps the clock on the step.
-        index = torch.arange(core.n_actions)
-        start = time.perf_counter()
-        for _ in range(n):
-            if core.done.all():
-                core.reset()
-            step(core, (core.action_mask * index).argmax(-1))
-        return (time.perf_counter() - start) / n
-
+    ahead = SkirmishCore(scenario, seed=0, compile="aot")
+    print(f"aot step: {ahead._advance.path}")
+    if args.build_only:
+        return
+    check_equal(scenario, args.check_steps)
+    compiled = SkirmishCore(scenario, seed=0, compile=True)
+    envs = {kind: SkirmishEnv(scenario, seed=0, compile_core=kind) for kind in (True, "aot")}
+    states = {kind: {"td": env.reset()} for kind, env in envs.items()}
     arms = {
-        "torch.compile": lambda n: step_round(compiled, lambda c, a: c._advance(a), n),
-        "AOTI": lambda n: step_round(ahead, aoti_step, n),
-        "AOTI loader": lambda n: step_round(ahead, loader_step, n),
-        "AOTI kernel": kernel_round,
+        "core, torch.compile": lambda n: core_round(compiled, n),
+        "core, aot": lambda n: core_round(ahead, n),
+        "env, torch.compile": lambda n: env_round(envs[True], states[True], n),
+        "env, aot": lambda n: env_round(envs["aot"], states["aot"], n),
+        "aot generated code": lambda n: generated_code_round(ahead, n),
     }
-    times: dict[str, list[float]] = {k: [] for k in arms}
     for arm in arms.values():
-        arm(20)  # warm-up
+        arm(30)  # warm-up: the first calls of each graph
+    times: dict[str, list[float]] = {k: [] for k in arms}
     order = list(arms)
     for r in range(args.rounds):
-        for name in order[r % len(order) :] + order[: r % len(order)]:  # each arm first in turn
+        for name in order[r % len(order) :] + order[: r % len(order)]:
             times[name].append(arms[name](args.steps))
     print(f"B = 1, {args.scenario}, {args.rounds} rounds x {args.steps} steps; us per step (env-steps/s):")
     for name, t in times.items():
         med = statistics.median(t)
         print(
-            f"{name:>14}  median {med * 1e6:7.0f} ({1 / med:5.0f})  min {min(t) * 1e6:7.0f}  max {max(t) * 1e6:7.0f}"
+            f"{name:>20}  median {med * 1e6:7.0f} ({1 / med:5.0f})  min {min(t) * 1e6:7.0f}  max {max(t) * 1e6:7.0f}"
         )
+    own = generated_call_us(arms["core, torch.compile"], args.steps * 2)
+    print(
+        f"the torch.compile core's own generated call (cProfile of {args.steps * 2} steps): {own:.0f} us per step"
+    )
 
 
 if __name__ == "__main__":

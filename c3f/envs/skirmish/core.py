@@ -141,6 +141,9 @@ _COMPILE_OPTIONS = {"cpp_wrapper": True}
 #: same-process A/B; per tick at B = 1,024, where the buffers are few and large, no gain; see
 #: docs/skirmish.md, "One buffer pool per step").
 _WHOLE_STEP_COMPILE_OPTIONS = {**_COMPILE_OPTIONS, "memory_planning": True}
+#: ``compile="aot"``: the whole-step options for AOTInductor, whose generated code is C++ anyway
+#: (``memory_planning`` matters more there: 524 -> 298 us of generated code per step at B = 1).
+_AOT_STEP_OPTIONS = {k: v for k, v in _WHOLE_STEP_COMPILE_OPTIONS.items() if k != "cpp_wrapper"}
 
 
 def resolve_attacks(
@@ -311,7 +314,11 @@ class SkirmishCore:
             instead of hundreds of small ops: several times the steps per second, after 10 s
             (per tick) to 2 min (whole step) of compilation on first use (per process and batch
             size). Float results may differ from the eager path in the last bits (the compiler
-            reorders arithmetic).
+            reorders arithmetic). ``"aot"`` (CPU, up to 256 battles): the same whole step built
+            ahead of time into a C++ library (:mod:`c3f.envs.skirmish.aot`) and called without
+            dynamo's per-call Python: about 1.7x the steps per second of ``True`` at B = 1,
+            after a build of minutes per setting and batch size that is kept on disk
+            (:func:`~c3f.envs.skirmish.aot.cache_dir`); its results equal ``True``'s.
 
     Examples:
         >>> from c3f.envs.skirmish.scenario import SkirmishScenario
@@ -331,7 +338,7 @@ class SkirmishCore:
         max_enemies: int | None = None,
         device: torch.device | str | None = None,
         seed: int = 0,
-        compile: bool = False,
+        compile: bool | str = False,
     ) -> None:
         if not isinstance(scenario, SkirmishScenario):
             raise ValueError(f"scenario={scenario!r}; expected a SkirmishScenario")
@@ -353,8 +360,15 @@ class SkirmishCore:
         self.n_types = len(UNIT_TYPES)
         self.dt = STEP_SECONDS / scenario.substeps
         self._passes = 1 if scenario.substeps >= _FINE_SUBSTEPS else 2
-        if not isinstance(compile, bool):
-            raise ValueError(f"compile={compile!r}; expected a bool")
+        if not (isinstance(compile, bool) or compile == "aot"):
+            raise ValueError(f"compile={compile!r}; expected a bool or 'aot'")
+        if compile == "aot" and self.device.type != "cpu":
+            raise ValueError(f"compile='aot' with device={self.device}; expected a CPU device")
+        if compile == "aot" and self.batch_size > _COMPILE_WHOLE_STEP_UP_TO:
+            raise ValueError(
+                f"compile='aot' with batch_size={self.batch_size}; expected at most "
+                f"{_COMPILE_WHOLE_STEP_UP_TO} (larger batches are faster tick by tick: compile=True)"
+            )
         self.compiled = compile
         # Skipping a tick's hit resolution when nobody fires is a data-dependent branch: eager on
         # CPU only (on an accelerator the check costs a device sync; a compiled graph cannot branch).
@@ -372,7 +386,7 @@ class SkirmishCore:
         self._build_constants()
         self._obs_layout = self.observation_entities()
         self._allocate()
-        if compile:
+        if compile is True:
             # fullgraph: a graph break would silently fall back to many small eager ops. Small
             # batches compile the whole step (one graph: the launch costs of small ops are what a
             # small batch pays for); large ones each tick alone, with the rest eager: inductor
@@ -392,6 +406,10 @@ class SkirmishCore:
         # navigation core does): constructing with a seed equals constructing, seeding, resetting,
         # and both front-ends' first battle after seed s is the same.
         self.seed(seed)
+        if compile == "aot":  # built from the whole state, so after the first reset made it
+            from c3f.envs.skirmish.aot import AOTStep
+
+            self._advance = AOTStep(self, _AOT_STEP_OPTIONS)
 
     # ------------------------------------------------------------------ construction
     def _build_constants(self) -> None:
@@ -1054,5 +1072,5 @@ class SkirmishCore:
     def __repr__(self) -> str:
         return (
             f"SkirmishCore({self.scenario.name}, batch_size={self.batch_size}, n_allies={self.n_allies}, "
-            f"n_enemies={self.n_enemies}, device={self.device}, compile={self.compiled})"
+            f"n_enemies={self.n_enemies}, device={self.device}, compile={self.compiled!r})"
         )

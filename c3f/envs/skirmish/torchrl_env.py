@@ -52,7 +52,8 @@ class SkirmishEnv(EnvBase):
             different team sizes share the observation/state/action layout.
         max_enemies: enemy slots ``M`` (default: the scenario's enemies).
         seed: initial seed (battle ``b`` uses ``seed + b``); :meth:`set_seed` re-seeds.
-        compile_core: the core's ``compile`` (one compiled graph per battle step; see
+        compile_core: the core's ``compile`` (``True``: one compiled graph per battle step;
+            ``"aot"``: that step built ahead of time, faster at small batches; see
             :class:`~c3f.envs.skirmish.core.SkirmishCore`). Not TorchRL's own ``compile=`` of
             every env, which compiles ``step_and_maybe_reset`` as a whole and breaks the graph at
             the action checks (measured: 7 env-steps/s at B = 1, against 275 eager).
@@ -79,7 +80,7 @@ class SkirmishEnv(EnvBase):
         max_allies: int | None = None,
         max_enemies: int | None = None,
         seed: int = 0,
-        compile_core: bool = False,
+        compile_core: bool | str = False,
     ) -> None:
         if isinstance(batch_size, int):
             batch_size = (batch_size,)

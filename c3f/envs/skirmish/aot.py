@@ -1,0 +1,151 @@
+"""The skirmish step built ahead of time: ``SkirmishCore(compile="aot")``.
+
+At a few battles a step is overhead, not arithmetic: on a 2-core Xeon the ``torch.compile`` step at
+B = 1 spends about half its time in the Python around its generated code (dynamo's frame entry and
+guards, AOTAutograd's runtime wrapper, the write-back of the state). Here the same step
+(:meth:`SkirmishCore._advance` after the action check) is exported as a function of the actions
+and every tensor the core holds (``torch.export``, non-strict), built into a C++ library by
+AOTInductor with the compiled core's inductor options, and called through the library's flat
+entry: about 1.7x the steps per second of ``compile=True`` at B = 1 there
+(``benchmarks/ab_skirmish_aoti.py``; docs/skirmish.md has the measurements).
+
+A build takes minutes, so packages are kept on disk (:func:`cache_dir`), named by everything a
+build bakes in: the sources of this package, the torch version, the inductor options, the
+scenario (its Python numbers become constants of the graph), the slot counts, the batch size and
+the device. A build is written to a temporary file and renamed, so processes that build the same
+package at once never load half a file.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import logging
+import os
+import tempfile
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from c3f.envs.skirmish.core import SkirmishCore
+
+__all__ = ["AOTStep", "cache_dir", "package_path"]
+
+_LOG = logging.getLogger(__name__)
+#: What the step returns, in the order of the library's first outputs.
+OUTPUTS = ("reward", "terminated", "truncated", "won")
+
+
+def cache_dir() -> Path:
+    """Where the built steps are kept: ``$C3F_CACHE_DIR/skirmish_aot`` (default ``~/.cache/c3f``)."""
+    root = os.environ.get("C3F_CACHE_DIR") or Path.home() / ".cache" / "c3f"
+    return Path(root) / "skirmish_aot"
+
+
+def state_names(core: SkirmishCore) -> list[str]:
+    """Every tensor ``core`` holds (battle state, the layouts it writes, its constants): the
+    library's inputs after the actions, and its outputs after :data:`OUTPUTS`."""
+    return [k for k, v in vars(core).items() if isinstance(v, torch.Tensor)]
+
+
+def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) -> Path:
+    """The package of ``core``'s step built with inductor ``options`` (in ``folder``, default
+    :func:`cache_dir`): its name digests everything the build depends on."""
+    here = Path(__file__).parent
+    digest = hashlib.sha256()
+    for source in sorted(here.glob("*.py")):
+        digest.update(source.name.encode() + source.read_bytes())
+    tensors = [
+        (k, tuple(v.shape), str(v.dtype)) for k, v in vars(core).items() if isinstance(v, torch.Tensor)
+    ]
+    key = (
+        torch.__version__,
+        sorted(options.items()),
+        repr(core.scenario),
+        core.batch_size,
+        core.n_allies,
+        core.n_enemies,
+        str(core.device),
+        tensors,
+    )
+    digest.update(repr(key).encode())
+    name = f"{core.scenario.name}_b{core.batch_size}_n{core.n_allies}_m{core.n_enemies}_{digest.hexdigest()[:16]}.pt2"
+    return (cache_dir() if folder is None else folder) / name
+
+
+class _FunctionalStep(torch.nn.Module):
+    """``SkirmishCore._advance`` as a function of the actions and the core's tensors, for export."""
+
+    def __init__(self, core: SkirmishCore) -> None:
+        super().__init__()
+        self.shell = copy.copy(core)
+        self.shell._skip_idle_ticks = False  # the eager shortcut branches on data; a graph cannot
+        self.names = state_names(core)
+
+    def forward(self, actions: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        from c3f.envs.skirmish.core import SkirmishCore
+
+        for k, v in zip(self.names, state, strict=True):
+            setattr(self.shell, k, v)
+        out = SkirmishCore._advance(self.shell, actions)
+        return tuple(out[k] for k in OUTPUTS) + tuple(getattr(self.shell, k) for k in self.names)
+
+
+def _build(core: SkirmishCore, options: dict, path: Path) -> None:
+    _LOG.warning("building the skirmish step ahead of time (minutes, once per setting): %s", path)
+    actions = torch.ones(core.batch_size, core.n_allies, dtype=torch.long, device=core.device)
+    state = tuple(getattr(core, k) for k in state_names(core))
+    program = torch.export.export(_FunctionalStep(core), (actions, *state), strict=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".pt2", dir=path.parent)
+    os.close(fd)
+    try:
+        with warnings.catch_warnings():
+            # torch 2.13's own deep copy of the exported graph trips its pytree deprecation; a copy
+            # of the options, which the build adds its own to (the next package's name reads them)
+            warnings.filterwarnings(
+                "ignore", r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning
+            )
+            torch._inductor.aoti_compile_and_package(
+                program, package_path=tmp, inductor_configs=dict(options)
+            )
+        os.replace(tmp, path)  # atomic: another process loads the whole package or builds its own
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+class AOTStep:
+    """``core``'s step as a built library: ``step(actions)`` advances ``core`` (its tensors are
+    replaced by the library's outputs) and returns :meth:`SkirmishCore.step`'s dict.
+
+    Args:
+        core: the core whose step it is; its shapes, scenario and device are the build's.
+        options: inductor options of the build.
+        folder: where packages are kept (default :func:`cache_dir`).
+    """
+
+    def __init__(self, core: SkirmishCore, options: dict, folder: Path | None = None) -> None:
+        self.core = core
+        self.names = state_names(core)
+        self.path = package_path(core, options, folder)
+        if not self.path.exists():
+            _build(core, options, self.path)
+        package = torch._inductor.aoti_load_package(str(self.path))
+        # The package's own entry takes and returns flat lists (its Python wrapper flattens and
+        # checks the inputs again on every call: about 100-300 us of a 570 us step at B = 1).
+        loader = getattr(package, "loader", None)
+        self._run: Callable[[list[torch.Tensor]], list[torch.Tensor]] = (
+            loader.run if callable(getattr(loader, "run", None)) else lambda flat: package(*flat)
+        )
+
+    def __call__(self, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+        core = self.core
+        out = self._run([actions, *(getattr(core, k) for k in self.names)])
+        for k, v in zip(self.names, out[len(OUTPUTS) :], strict=True):
+            setattr(core, k, v)
+        return dict(zip(OUTPUTS, out[: len(OUTPUTS)], strict=True))

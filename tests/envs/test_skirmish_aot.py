@@ -1,0 +1,118 @@
+"""``SkirmishCore(compile="aot")``: the whole step built ahead of time (``c3f.envs.skirmish.aot``).
+
+The build takes minutes, so the tests that build are ``slow`` and share one package (one
+scenario and batch size) in a temporary cache folder; the default run checks the refusals and what
+names a package, which need no build.
+"""
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from c3f.envs.skirmish import SkirmishEnv
+from c3f.envs.skirmish import aot as aot_module
+from c3f.envs.skirmish.aot import package_path
+from c3f.envs.skirmish.core import _AOT_STEP_OPTIONS, SkirmishCore
+from c3f.envs.skirmish.policies import attack_nearest, random_actions
+from c3f.envs.skirmish.scenario import SkirmishScenario
+
+SCENARIO = SkirmishScenario.from_name("3s2z_vs_3s2z")
+BATCH = 2
+
+
+def test_compile_aot_refusals_name_the_argument():
+    with pytest.raises(ValueError, match=r"compile='jit'; expected a bool or 'aot'"):
+        SkirmishCore(SCENARIO, compile="jit")
+    with pytest.raises(ValueError, match=r"compile='aot' with batch_size=257; expected at most 256"):
+        SkirmishCore(SCENARIO, batch_size=257, compile="aot")
+    with pytest.raises(ValueError, match=r"compile='aot' with device=meta; expected a CPU device"):
+        SkirmishCore(SCENARIO, device="meta", compile="aot")
+
+
+def test_a_package_is_named_by_what_its_build_bakes_in(tmp_path):
+    def path(scenario=SCENARIO, batch_size=BATCH, seed=0, options=_AOT_STEP_OPTIONS, **kwargs):
+        core = SkirmishCore(scenario, batch_size=batch_size, seed=seed, **kwargs)
+        return package_path(core, options, tmp_path)
+
+    base = path()
+    assert base.parent == tmp_path and base.suffix == ".pt2"
+    assert path(seed=5) == base  # the battles' state is an input, not part of the build
+    others = [
+        path(scenario=SkirmishScenario.from_name("2s3z_vs_2s3z")),  # same team size, other units
+        path(scenario=replace(SCENARIO, reward_win=100.0)),  # same name, a number the graph bakes in
+        path(scenario=replace(SCENARIO, episode_limit=60)),
+        path(batch_size=BATCH + 1),
+        path(max_allies=6),
+        path(max_enemies=6),
+        path(options={**_AOT_STEP_OPTIONS, "memory_planning": False}),
+    ]
+    assert len({base, *others}) == 1 + len(others)
+
+
+def test_the_default_cache_folder_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("C3F_CACHE_DIR", str(tmp_path))
+    assert aot_module.cache_dir() == tmp_path / "skirmish_aot"
+
+
+@pytest.fixture(scope="module")
+def aot_cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("C3F_CACHE_DIR", str(tmp_path_factory.mktemp("c3f_cache")))
+        yield aot_module.cache_dir()
+
+
+@pytest.fixture(scope="module")
+def built(aot_cache):
+    """The one build of these tests (about 3 min): the package of SCENARIO at BATCH battles."""
+    options = dict(_AOT_STEP_OPTIONS)
+    core = SkirmishCore(SCENARIO, batch_size=BATCH, seed=4, compile="aot")
+    assert options == _AOT_STEP_OPTIONS  # the build did not add to them (the next name reads them)
+    assert core._advance.path.parent == aot_cache and core._advance.path.exists()
+    return core._advance.path
+
+
+@pytest.mark.slow
+def test_the_aot_step_plays_the_compiled_steps_battles(built):
+    """Step by step, with the action check and partial resets, every tensor of the core equals the
+    ``torch.compile`` core's (the same generated arithmetic)."""
+    ahead = SkirmishCore(SCENARIO, batch_size=BATCH, seed=4, compile="aot")
+    compiled = SkirmishCore(SCENARIO, batch_size=BATCH, seed=4, compile=True)
+    g = torch.Generator().manual_seed(0)
+    resets = 0
+    for _ in range(150):
+        actions = (
+            attack_nearest(ahead) if bool(torch.rand((), generator=g) < 0.5) else random_actions(ahead, g)
+        )
+        out_a, out_c = ahead.step(actions), compiled.step(actions)
+        for key in out_c:
+            assert torch.equal(out_a[key], out_c[key]), key
+        for name, value in vars(compiled).items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(getattr(ahead, name), value), name
+        if ahead.done.any():
+            resets += 1
+            done = ahead.done.clone()
+            ahead.reset(done)
+            compiled.reset(done)
+    assert resets >= 2
+    bad = torch.full((BATCH, ahead.n_allies), 6 + ahead.n_enemies + 3)  # out of range: still checked
+    with pytest.raises(ValueError, match="actions"):
+        ahead.step(bad)
+
+
+@pytest.mark.slow
+def test_a_built_step_is_loaded_not_rebuilt_and_serves_the_torchrl_env(built, monkeypatch):
+    def no_build(*args, **kwargs):
+        raise AssertionError("built again")
+
+    monkeypatch.setattr(aot_module, "_build", no_build)
+    again = SkirmishCore(SCENARIO, batch_size=BATCH, seed=1, compile="aot")  # another seed: the same build
+    assert again._advance.path == built
+    env_aot = SkirmishEnv(SCENARIO, batch_size=[BATCH], seed=3, compile_core="aot")
+    env_compiled = SkirmishEnv(SCENARIO, batch_size=[BATCH], seed=3, compile_core=True)
+    torch.manual_seed(0)
+    a = env_aot.rollout(40, break_when_any_done=False)
+    torch.manual_seed(0)
+    c = env_compiled.rollout(40, break_when_any_done=False)
+    assert (a == c).all()
