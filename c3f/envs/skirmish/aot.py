@@ -59,9 +59,7 @@ def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) 
     digest = hashlib.sha256()
     for source in sorted(here.glob("*.py")):
         digest.update(source.name.encode() + source.read_bytes())
-    tensors = [
-        (k, tuple(v.shape), str(v.dtype)) for k, v in vars(core).items() if isinstance(v, torch.Tensor)
-    ]
+    tensors = [(k, tuple(getattr(core, k).shape), str(getattr(core, k).dtype)) for k in state_names(core)]
     key = (
         torch.__version__,
         sorted(options.items()),
@@ -96,7 +94,9 @@ class _FunctionalStep(torch.nn.Module):
 
 
 def _build(core: SkirmishCore, options: dict, path: Path) -> None:
-    _LOG.warning("building the skirmish step ahead of time (minutes, once per setting): %s", path)
+    _LOG.warning(
+        "building the skirmish step ahead of time (minutes, once per setting and batch size): %s", path
+    )
     actions = torch.ones(core.batch_size, core.n_allies, dtype=torch.long, device=core.device)
     state = tuple(getattr(core, k) for k in state_names(core))
     program = torch.export.export(_FunctionalStep(core), (actions, *state), strict=False)
@@ -120,8 +120,8 @@ def _build(core: SkirmishCore, options: dict, path: Path) -> None:
 
 
 class AOTStep:
-    """``core``'s step as a built library: ``step(actions)`` advances ``core`` (its tensors are
-    replaced by the library's outputs) and returns :meth:`SkirmishCore.step`'s dict.
+    """``core``'s step as a built library: called with the actions ``[B, N]``, it advances ``core``
+    (its tensors are replaced by the library's outputs) and returns :meth:`SkirmishCore.step`'s dict.
 
     Args:
         core: the core whose step it is; its shapes, scenario and device are the build's.
