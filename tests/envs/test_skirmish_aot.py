@@ -74,16 +74,19 @@ def built(aot_cache):
 
 @pytest.mark.slow
 def test_the_aot_step_plays_the_compiled_steps_battles(built):
-    """Step by step, with the action check and partial resets, every tensor of the core equals the
-    ``torch.compile`` core's (the same generated arithmetic)."""
+    """Step by step, with the action check, partial resets and strided actions, every tensor of the
+    core equals the ``torch.compile`` core's (the same generated arithmetic)."""
     ahead = SkirmishCore(SCENARIO, batch_size=BATCH, seed=4, compile="aot")
     compiled = SkirmishCore(SCENARIO, batch_size=BATCH, seed=4, compile=True)
     g = torch.Generator().manual_seed(0)
-    resets = 0
-    for _ in range(150):
+    partial_resets = 0
+    for t in range(150):
         actions = (
             attack_nearest(ahead) if bool(torch.rand((), generator=g) < 0.5) else random_actions(ahead, g)
         )
+        if t % 2:  # a strided view, as a column of a stored rollout is: the library must not misread it
+            actions = torch.stack([actions, torch.zeros_like(actions)], -1)[..., 0]
+            assert not actions.is_contiguous()
         out_a, out_c = ahead.step(actions), compiled.step(actions)
         for key in out_c:
             assert torch.equal(out_a[key], out_c[key]), key
@@ -91,11 +94,11 @@ def test_the_aot_step_plays_the_compiled_steps_battles(built):
             if isinstance(value, torch.Tensor):
                 assert torch.equal(getattr(ahead, name), value), name
         if ahead.done.any():
-            resets += 1
             done = ahead.done.clone()
+            partial_resets += int(not done.all())
             ahead.reset(done)
             compiled.reset(done)
-    assert resets >= 2
+    assert partial_resets >= 1
     bad = torch.full((BATCH, ahead.n_allies), 6 + ahead.n_enemies + 3)  # out of range: still checked
     with pytest.raises(ValueError, match="actions"):
         ahead.step(bad)

@@ -6,13 +6,14 @@ guards, AOTAutograd's runtime wrapper, the write-back of the state). Here the sa
 (:meth:`SkirmishCore._advance` after the action check) is exported as a function of the actions
 and every tensor the core holds (``torch.export``, non-strict), built into a C++ library by
 AOTInductor with the compiled core's inductor options, and called through the library's flat
-entry: about 1.7x the steps per second of ``compile=True`` at B = 1 there
+entry: about 1.9x the steps per second of ``compile=True`` at B = 1 there
 (``benchmarks/ab_skirmish_aoti.py``; docs/skirmish.md has the measurements).
 
 A build takes minutes, so packages are kept on disk (:func:`cache_dir`), named by everything a
-build bakes in: the sources of this package, the torch version, the inductor options, the
-scenario (its Python numbers become constants of the graph), the slot counts, the batch size and
-the device. A build is written to a temporary file and renamed, so processes that build the same
+build bakes in: the sources of this package, the torch version, the CPU architecture and vector
+instruction set it was built for, the inductor options, the unit stats, the scenario (its Python
+numbers become constants of the graph), the slot counts, the batch size and the device. Not
+locked: processes that miss the same package each build it. A build is written to a temporary file and renamed, so processes that build the same
 package at once never load half a file.
 """
 
@@ -22,6 +23,7 @@ import copy
 import hashlib
 import logging
 import os
+import platform
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -29,6 +31,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
+from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+from c3f.envs.skirmish.units import UNIT_TYPES
 
 if TYPE_CHECKING:
     from c3f.envs.skirmish.core import SkirmishCore
@@ -62,6 +67,11 @@ def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) 
     tensors = [(k, tuple(getattr(core, k).shape), str(getattr(core, k).dtype)) for k in state_names(core)]
     key = (
         torch.__version__,
+        # inductor builds for this CPU (-march=native): a cache shared by other machines must not
+        # hand them this library
+        platform.machine(),
+        str(pick_vec_isa()),
+        repr(UNIT_TYPES),  # the unit stats become constants of the graph (the core's _col)
         sorted(options.items()),
         repr(core.scenario),
         core.batch_size,
@@ -105,14 +115,15 @@ def _build(core: SkirmishCore, options: dict, path: Path) -> None:
     os.close(fd)
     try:
         with warnings.catch_warnings():
-            # torch 2.13's own deep copy of the exported graph trips its pytree deprecation; a copy
-            # of the options, which the build adds its own to (the next package's name reads them)
+            # torch 2.13's own deep copy of the exported graph trips its pytree deprecation
             warnings.filterwarnings(
                 "ignore", r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning
             )
+            # a copy: the build adds its own entries to the dict (the next package's name reads it)
             torch._inductor.aoti_compile_and_package(
                 program, package_path=tmp, inductor_configs=dict(options)
             )
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would shut out the other users of a shared cache
         os.replace(tmp, path)  # atomic: another process loads the whole package or builds its own
     finally:
         if os.path.exists(tmp):
@@ -136,8 +147,8 @@ class AOTStep:
         if not self.path.exists():
             _build(core, options, self.path)
         package = torch._inductor.aoti_load_package(str(self.path))
-        # The package's own entry takes and returns flat lists (its Python wrapper flattens and
-        # checks the inputs again on every call: about 100-300 us of a 570 us step at B = 1).
+        # The loader's entry takes and returns flat lists; the package's Python wrapper parses its
+        # call spec and flattens the inputs on every call (100-350 us a step at B = 1 here).
         loader = getattr(package, "loader", None)
         self._run: Callable[[list[torch.Tensor]], list[torch.Tensor]] = (
             loader.run if callable(getattr(loader, "run", None)) else lambda flat: package(*flat)
@@ -145,7 +156,11 @@ class AOTStep:
 
     def __call__(self, actions: torch.Tensor) -> dict[str, torch.Tensor]:
         core = self.core
-        out = self._run([actions, *(getattr(core, k) for k in self.names)])
+        # The library reads its inputs with the strides it was built for and checks none of them:
+        # strided actions (a column of a stored rollout) would be misread, an expanded one read
+        # out of bounds. The core's own tensors keep their layout (the step writes them back).
+        flat = [actions.contiguous(), *(getattr(core, k) for k in self.names)]
+        out = self._run(flat)
         for k, v in zip(self.names, out[len(OUTPUTS) :], strict=True):
             setattr(core, k, v)
         return dict(zip(OUTPUTS, out[: len(OUTPUTS)], strict=True))

@@ -316,9 +316,10 @@ class SkirmishCore:
             size). Float results may differ from the eager path in the last bits (the compiler
             reorders arithmetic). ``"aot"`` (CPU, up to 256 battles): the same whole step built
             ahead of time into a C++ library (:mod:`c3f.envs.skirmish.aot`) and called without
-            dynamo's per-call Python: about 1.7x the steps per second of ``True`` at B = 1,
+            dynamo's per-call Python: about 1.9x the steps per second of ``True`` at B = 1,
             after a build of minutes per setting and batch size that is kept on disk
-            (:func:`~c3f.envs.skirmish.aot.cache_dir`); its results equal ``True``'s.
+            (:func:`~c3f.envs.skirmish.aot.cache_dir`); its results equal ``True``'s (tested: 2s3z
+            at B = 1, 3s2z at B = 2).
 
     Examples:
         >>> from c3f.envs.skirmish.scenario import SkirmishScenario
