@@ -10,7 +10,10 @@ library's flat entry. Arms, on the same scenario, in interleaved rounds (each ar
 - ``env, torch.compile`` / ``env, aot``: the TorchRL env, ``SkirmishEnv.step_and_maybe_reset``
   (what a collector calls), on those cores;
 - ``aot generated code``: the built library on a fixed state, no Python around it (a lower bound
-  of any wrapper of this build).
+  of any wrapper of this build);
+- ``TorchRL floor``: ``step_and_maybe_reset`` of an env with ``SkirmishEnv``'s specs whose
+  ``_step`` only hands back a copy of one fixed output (no battle, never done): what TorchRL's
+  own step path and the policy cost, a lower bound of any env a collector drives with these specs.
 
 Every step arm includes a cheap valid policy (each unit's highest available action: attack an
 enemy in range, else move west; no-op when dead: the graph has no data-dependent branch, so its
@@ -65,6 +68,21 @@ def env_round(env: SkirmishEnv, state: dict, n: int) -> float:
         _, td = env.step_and_maybe_reset(td)
     state["td"] = td
     return (time.perf_counter() - start) / n
+
+
+class TorchRLFloor(SkirmishEnv):
+    """``SkirmishEnv``'s specs and output layout, no battle: ``_step`` copies one fixed output."""
+
+    def _step(self, tensordict):
+        out = self._fixed.copy()  # shallow, as cheap as handing back tensors gets
+        out.set("reward", self._reward.clone())
+        return out
+
+
+def torchrl_floor(scenario: SkirmishScenario) -> TorchRLFloor:
+    env = TorchRLFloor(scenario, seed=0)
+    env._fixed, env._reward = env.reset(), torch.zeros(1)
+    return env
 
 
 def generated_code_round(core: SkirmishCore, n: int) -> float:
@@ -128,6 +146,7 @@ def main() -> None:
     check_equal(scenario, args.check_steps)
     compiled = SkirmishCore(scenario, seed=0, compile=True)
     envs = {kind: SkirmishEnv(scenario, seed=0, compile_core=kind) for kind in (True, "aot")}
+    envs["floor"] = torchrl_floor(scenario)
     states = {kind: {"td": env.reset()} for kind, env in envs.items()}
     arms = {
         "core, torch.compile": lambda n: core_round(compiled, n),
@@ -135,6 +154,7 @@ def main() -> None:
         "env, torch.compile": lambda n: env_round(envs[True], states[True], n),
         "env, aot": lambda n: env_round(envs["aot"], states["aot"], n),
         "aot generated code": lambda n: generated_code_round(ahead, n),
+        "TorchRL floor": lambda n: env_round(envs["floor"], states["floor"], n),
     }
     for arm in arms.values():
         arm(30)  # warm-up: the first calls of each graph

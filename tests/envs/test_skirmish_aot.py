@@ -5,6 +5,8 @@ scenario and batch size) in a temporary cache folder; the default run checks the
 names a package, which need no build.
 """
 
+import threading
+import time
 from dataclasses import replace
 
 import pytest
@@ -53,6 +55,31 @@ def test_a_package_is_named_by_what_its_build_bakes_in(tmp_path):
 def test_the_default_cache_folder_follows_the_environment(monkeypatch, tmp_path):
     monkeypatch.setenv("C3F_CACHE_DIR", str(tmp_path))
     assert aot_module.cache_dir() == tmp_path / "skirmish_aot"
+
+
+def test_builders_that_miss_one_package_at_once_build_it_once(monkeypatch, tmp_path):
+    # flock locks an open file, so two threads that open the lock file each contend as two
+    # processes would; a barrier lines them up at the check, and the build only logs and waits.
+    package, builds = tmp_path / "step.pt2", []
+    at_the_check = threading.Barrier(2)
+
+    def build(core, options, path):
+        builds.append(threading.current_thread().name)
+        time.sleep(0.5)
+        path.write_bytes(b"built")
+
+    monkeypatch.setattr(aot_module, "_build", build)
+
+    def miss():
+        at_the_check.wait()
+        aot_module._ensure_built(None, {}, package)
+
+    racers = [threading.Thread(target=miss, name=name) for name in "ab"]
+    for racer in racers:
+        racer.start()
+    for racer in racers:
+        racer.join(timeout=60)
+    assert package.read_bytes() == b"built" and len(builds) == 1
 
 
 @pytest.fixture(scope="module")

@@ -12,13 +12,15 @@ entry: about 1.9x the steps per second of ``compile=True`` at B = 1 there
 A build takes minutes, so packages are kept on disk (:func:`cache_dir`), named by everything a
 build bakes in: the sources of this package, the torch version, the CPU architecture and vector
 instruction set it was built for, the inductor options, the unit stats, the scenario (its Python
-numbers become constants of the graph), the slot counts, the batch size and the device. Not
-locked: processes that miss the same package each build it. A build is written to a temporary file and renamed, so processes that build the same
-package at once never load half a file.
+numbers become constants of the graph), the slot counts, the batch size and the device. A build
+holds a lock on a file beside the package (POSIX ``flock``), so processes that miss the same package
+wait for one build instead of each building it; it is written to a temporary file and renamed, so
+no process loads half a file (on a system without ``flock`` that is the only guard).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import logging
@@ -26,7 +28,7 @@ import os
 import platform
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -130,6 +132,33 @@ def _build(core: SkirmishCore, options: dict, path: Path) -> None:
             os.unlink(tmp)
 
 
+@contextlib.contextmanager
+def _build_lock(path: Path) -> Iterator[None]:
+    """Holds an exclusive lock on ``<path>.lock`` (released when the process ends, if not before)."""
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): concurrent misses each build; the rename still guards
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _ensure_built(core: SkirmishCore, options: dict, path: Path) -> None:
+    """Builds ``core``'s step into ``path`` unless it is there; one process builds at a time, and
+    a process that waited for another's build of the same package uses it."""
+    if path.exists():
+        return
+    with _build_lock(path):
+        if not path.exists():  # built by the process that held the lock before
+            _build(core, options, path)
+
+
 class AOTStep:
     """``core``'s step as a built library: called with the actions ``[B, N]``, it advances ``core``
     (its tensors are replaced by the library's outputs) and returns :meth:`SkirmishCore.step`'s dict.
@@ -144,8 +173,7 @@ class AOTStep:
         self.core = core
         self.names = state_names(core)
         self.path = package_path(core, options, folder)
-        if not self.path.exists():
-            _build(core, options, self.path)
+        _ensure_built(core, options, self.path)
         package = torch._inductor.aoti_load_package(str(self.path))
         # The loader's entry takes and returns flat lists; the package's Python wrapper parses its
         # call spec and flattens the inputs on every call (100-350 us a step at B = 1 here).

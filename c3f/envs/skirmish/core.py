@@ -70,6 +70,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from types import SimpleNamespace
+from typing import Literal
 
 import torch
 
@@ -339,7 +340,7 @@ class SkirmishCore:
         max_enemies: int | None = None,
         device: torch.device | str | None = None,
         seed: int = 0,
-        compile: bool | str = False,
+        compile: bool | Literal["aot"] = False,
     ) -> None:
         if not isinstance(scenario, SkirmishScenario):
             raise ValueError(f"scenario={scenario!r}; expected a SkirmishScenario")

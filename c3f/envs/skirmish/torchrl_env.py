@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -80,7 +81,7 @@ class SkirmishEnv(EnvBase):
         max_allies: int | None = None,
         max_enemies: int | None = None,
         seed: int = 0,
-        compile_core: bool | str = False,
+        compile_core: bool | Literal["aot"] = False,
     ) -> None:
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
