@@ -18,6 +18,7 @@ from c3f.envs.skirmish.aot import package_path
 from c3f.envs.skirmish.core import _AOT_STEP_OPTIONS, SkirmishCore
 from c3f.envs.skirmish.policies import attack_nearest, random_actions
 from c3f.envs.skirmish.scenario import SkirmishScenario
+from c3f.envs.skirmish.units import UNIT_TYPES
 
 SCENARIO = SkirmishScenario.from_name("3s2z_vs_3s2z")
 BATCH = 2
@@ -30,12 +31,30 @@ def test_compile_aot_refusals_name_the_argument():
         SkirmishCore(SCENARIO, batch_size=257, compile="aot")
     with pytest.raises(ValueError, match=r"compile='aot' with device=meta; expected a CPU device"):
         SkirmishCore(SCENARIO, device="meta", compile="aot")
+    with pytest.raises(ValueError, match=r"compile_core='jit'; expected a bool or 'aot'"):
+        SkirmishEnv(SCENARIO, compile_core="jit")
 
 
-def test_a_package_is_named_by_what_its_build_bakes_in(tmp_path):
-    def path(scenario=SCENARIO, batch_size=BATCH, seed=0, options=_AOT_STEP_OPTIONS, **kwargs):
-        core = SkirmishCore(scenario, batch_size=batch_size, seed=seed, **kwargs)
+class _SubclassedCore(SkirmishCore):
+    """Another class traces its own step (its overrides), so it is another package."""
+
+
+def test_a_package_is_named_by_what_its_build_bakes_in(monkeypatch, tmp_path):
+    def path(
+        scenario=SCENARIO, batch_size=BATCH, seed=0, options=_AOT_STEP_OPTIONS, kind=SkirmishCore, **kwargs
+    ):
+        core = kind(scenario, batch_size=batch_size, seed=seed, **kwargs)
         return package_path(core, options, tmp_path)
+
+    def path_with(name, value):  # the name under another value of what the build reads around it
+        with monkeypatch.context() as patch:
+            patch.setattr(aot_module, name, lambda: value)
+            return path()
+
+    def path_with_stalker(**stats):
+        with monkeypatch.context() as patch:
+            patch.setitem(UNIT_TYPES, "stalker", replace(UNIT_TYPES["stalker"], **stats))
+            return path()
 
     base = path()
     assert base.parent == tmp_path and base.suffix == ".pt2"
@@ -48,8 +67,44 @@ def test_a_package_is_named_by_what_its_build_bakes_in(tmp_path):
         path(max_allies=6),
         path(max_enemies=6),
         path(options={**_AOT_STEP_OPTIONS, "memory_planning": False}),
+        path(scenario=replace(SCENARIO, substeps=4)),
+        path(kind=_SubclassedCore),
+        # the same prefix (setting, batch, slots): only the digest can tell these apart
+        path_with_stalker(damage=UNIT_TYPES["stalker"].damage + 1),
+        path_with("_cpu_flags", "fpu sse2 avx2"),
+        path_with("parallel_num_threads", 7),
     ]
     assert len({base, *others}) == 1 + len(others)
+    assert path() == base  # the patches are gone: the name is a function of what it reads
+
+
+class _CoreThatAddsATensor(SkirmishCore):
+    def _advance(self, actions):
+        out = super()._advance(actions)
+        self.extra = torch.zeros(1)  # not among the tensors a built step writes back
+        return out
+
+
+class _CoreThatReplacesAPythonValue(SkirmishCore):
+    def _advance(self, actions):
+        out = super()._advance(actions)
+        self.scenario = replace(self.scenario)  # a build would bake the first one in
+        return out
+
+
+def test_a_step_that_a_build_could_not_write_back_is_refused_before_building():
+    def trace(kind):  # the exported function, run eagerly (what export traces, without a build)
+        core = kind(SCENARIO, batch_size=BATCH, seed=1)
+        state = [getattr(core, k) for k in aot_module.state_names(core)]
+        return aot_module._FunctionalStep(core)(torch.ones(BATCH, core.n_allies, dtype=torch.long), *state)
+
+    assert len(trace(SkirmishCore)) == len(aot_module.OUTPUTS) + len(
+        aot_module.state_names(SkirmishCore(SCENARIO))
+    )
+    with pytest.raises(RuntimeError, match=r"changed the core's tensor attributes \(\['extra'\]\)"):
+        trace(_CoreThatAddsATensor)
+    with pytest.raises(RuntimeError, match=r"changed the core's Python attributes \['scenario'\]"):
+        trace(_CoreThatReplacesAPythonValue)
 
 
 def test_the_default_cache_folder_follows_the_environment(monkeypatch, tmp_path):
@@ -60,8 +115,8 @@ def test_the_default_cache_folder_follows_the_environment(monkeypatch, tmp_path)
 def test_builders_that_miss_one_package_at_once_build_it_once(monkeypatch, tmp_path):
     # flock locks an open file, so two threads that open the lock file each contend as two
     # processes would; a barrier lines them up at the check, and the build only logs and waits.
-    package, builds = tmp_path / "step.pt2", []
-    at_the_check = threading.Barrier(2)
+    package, builds, errors = tmp_path / "step.pt2", [], []
+    at_the_check = threading.Barrier(2, timeout=30)
 
     def build(core, options, path):
         builds.append(threading.current_thread().name)
@@ -71,15 +126,31 @@ def test_builders_that_miss_one_package_at_once_build_it_once(monkeypatch, tmp_p
     monkeypatch.setattr(aot_module, "_build", build)
 
     def miss():
-        at_the_check.wait()
-        aot_module._ensure_built(None, {}, package)
+        try:
+            at_the_check.wait()
+            aot_module._ensure_built(None, {}, package)
+            assert package.exists()  # each comes back with a package to load, the waiter too
+        except BaseException as error:  # a thread's exception would be printed, not raised
+            errors.append(error)
 
-    racers = [threading.Thread(target=miss, name=name) for name in "ab"]
+    racers = [threading.Thread(target=miss, name=name, daemon=True) for name in "ab"]
     for racer in racers:
         racer.start()
     for racer in racers:
         racer.join(timeout=60)
+    assert not errors and not any(racer.is_alive() for racer in racers)
     assert package.read_bytes() == b"built" and len(builds) == 1
+
+
+def test_a_build_clears_what_a_killed_build_of_its_package_left(monkeypatch, tmp_path):
+    package = tmp_path / "step.pt2"
+    left = [tmp_path / ".step.partial-abc123.pt2", tmp_path / ".other.partial-abc123.pt2"]
+    for file in left:
+        file.write_bytes(b"half a build")
+    monkeypatch.setattr(aot_module, "_build", lambda core, options, path: path.write_bytes(b"built"))
+    aot_module._ensure_built(None, {}, package)
+    assert package.read_bytes() == b"built"
+    assert not left[0].exists() and left[1].exists()  # another package's is not this build's to clear
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,14 @@ entry: about 1.9x the steps per second of ``compile=True`` at B = 1 there
 (``benchmarks/ab_skirmish_aoti.py``; docs/skirmish.md has the measurements).
 
 A build takes minutes, so packages are kept on disk (:func:`cache_dir`), named by everything a
-build bakes in: the sources of this package, the torch version, the CPU architecture and vector
-instruction set it was built for, the inductor options, the unit stats, the scenario (its Python
-numbers become constants of the graph), the slot counts, the batch size and the device. A build
-holds a lock on a file beside the package (POSIX ``flock``), so processes that miss the same package
-wait for one build instead of each building it; it is written to a temporary file and renamed, so
-no process loads half a file (on a system without ``flock`` that is the only guard).
+build bakes in: the sources of this package, the core's class, the torch version, the CPU it was
+built for (architecture, vector instruction set, the CPU's feature flags: inductor builds with
+``-march=native``), the number of threads of its parallel loops, the inductor options, the unit
+stats, the scenario (its Python numbers become constants of the graph), the slot counts, the batch
+size and the device. A build holds a lock on a file beside the package (POSIX ``flock``), so
+processes that miss the same package wait for one build instead of each building it; it is written
+to a temporary file and renamed, so no process loads half a file (where ``flock`` is missing or
+refused, that is the only guard).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from typing import TYPE_CHECKING
 
 import torch
 from torch._inductor.cpu_vec_isa import pick_vec_isa
+from torch._inductor.utils import parallel_num_threads
 
 from c3f.envs.skirmish.units import UNIT_TYPES
 
@@ -59,6 +62,19 @@ def state_names(core: SkirmishCore) -> list[str]:
     return [k for k, v in vars(core).items() if isinstance(v, torch.Tensor)]
 
 
+def _cpu_flags() -> str:
+    """The CPU's feature flags (Linux), else the processor's name: ``-march=native`` code for one
+    CPU may use instructions another CPU of the same vector ISA lacks."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            for line in info:
+                if line.startswith("flags"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) -> Path:
     """The package of ``core``'s step built with inductor ``options`` (in ``folder``, default
     :func:`cache_dir`): its name digests everything the build depends on."""
@@ -68,11 +84,15 @@ def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) 
         digest.update(source.name.encode() + source.read_bytes())
     tensors = [(k, tuple(getattr(core, k).shape), str(getattr(core, k).dtype)) for k in state_names(core)]
     key = (
+        # the step traced is the class's (a subclass may override its rules)
+        f"{type(core).__module__}.{type(core).__qualname__}",
         torch.__version__,
         # inductor builds for this CPU (-march=native): a cache shared by other machines must not
         # hand them this library
         platform.machine(),
         str(pick_vec_isa()),
+        _cpu_flags(),
+        parallel_num_threads(),  # the generated parallel loops are built for this many threads
         repr(UNIT_TYPES),  # the unit stats become constants of the graph (the core's _col)
         sorted(options.items()),
         repr(core.scenario),
@@ -97,12 +117,29 @@ class _FunctionalStep(torch.nn.Module):
         self.names = state_names(core)
 
     def forward(self, actions: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        from c3f.envs.skirmish.core import SkirmishCore
-
         for k, v in zip(self.names, state, strict=True):
             setattr(self.shell, k, v)
-        out = SkirmishCore._advance(self.shell, actions)
+        others = {k: v for k, v in vars(self.shell).items() if not isinstance(v, torch.Tensor)}
+        out = type(self.shell)._advance(self.shell, actions)
+        # Only the tensors in self.names are written back after a call: a step that made a new
+        # tensor attribute, or changed a Python one (a number would be baked in), would be lost.
+        if state_names(self.shell) != self.names:
+            raise RuntimeError(
+                f"the step changed the core's tensor attributes ({sorted(set(state_names(self.shell)) ^ set(self.names))}); "
+                "expected the same tensors before and after: the built step could not write them back"
+            )
+        changed = [k for k, v in vars(self.shell).items() if k in others and others[k] is not v]
+        if changed or not others.keys() <= vars(self.shell).keys():
+            raise RuntimeError(
+                f"the step changed the core's Python attributes {changed or sorted(others.keys() - vars(self.shell).keys())}; "
+                "expected only tensors to change (a built step bakes Python values in as constants)"
+            )
         return tuple(out[k] for k in OUTPUTS) + tuple(getattr(self.shell, k) for k in self.names)
+
+
+def _partial_prefix(path: Path) -> str:
+    """The name a build in progress of ``path`` starts with (a killed build leaves such a file)."""
+    return f".{path.stem}.partial-"
 
 
 def _build(core: SkirmishCore, options: dict, path: Path) -> None:
@@ -113,7 +150,7 @@ def _build(core: SkirmishCore, options: dict, path: Path) -> None:
     state = tuple(getattr(core, k) for k in state_names(core))
     program = torch.export.export(_FunctionalStep(core), (actions, *state), strict=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".pt2", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=_partial_prefix(path), suffix=".pt2", dir=path.parent)
     os.close(fd)
     try:
         with warnings.catch_warnings():
@@ -133,20 +170,37 @@ def _build(core: SkirmishCore, options: dict, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def _build_lock(path: Path) -> Iterator[None]:
-    """Holds an exclusive lock on ``<path>.lock`` (released when the process ends, if not before)."""
+def _build_lock(path: Path) -> Iterator[bool]:
+    """Holds an exclusive lock on ``<path>.lock`` (released when the process ends, if not before);
+    yields whether the lock is held (False where ``flock`` is missing or refused)."""
     try:
         import fcntl
     except ImportError:  # no flock (Windows): concurrent misses each build; the rename still guards
-        yield
+        yield False
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(path.name + ".lock"), "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
+    lock = path.with_name(path.name + ".lock")
+    # Read-only: flock needs no write access, so the other users of a shared cache can take the
+    # lock on a file this one created.
+    fd = os.open(lock, os.O_RDONLY | os.O_CREAT, 0o666)
+    try:
         try:
-            yield
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            held = True
+        except BlockingIOError:
+            _LOG.warning("waiting for another process's build of %s (it holds %s)", path, lock)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            held = True
+        except OSError as error:  # a filesystem without flock (some NFS, FUSE mounts)
+            _LOG.warning("cannot lock %s (%s): building without the lock", lock, error)
+            held = False
+        try:
+            yield held
         finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+            if held:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
 def _ensure_built(core: SkirmishCore, options: dict, path: Path) -> None:
@@ -154,9 +208,13 @@ def _ensure_built(core: SkirmishCore, options: dict, path: Path) -> None:
     a process that waited for another's build of the same package uses it."""
     if path.exists():
         return
-    with _build_lock(path):
-        if not path.exists():  # built by the process that held the lock before
-            _build(core, options, path)
+    with _build_lock(path) as held:
+        if path.exists():  # built by the process that held the lock before
+            return
+        if held:  # nobody else is building this package: what is left of one was killed
+            for partial in path.parent.glob(_partial_prefix(path) + "*"):
+                partial.unlink(missing_ok=True)
+        _build(core, options, path)
 
 
 class AOTStep:
@@ -174,7 +232,12 @@ class AOTStep:
         self.names = state_names(core)
         self.path = package_path(core, options, folder)
         _ensure_built(core, options, self.path)
-        package = torch._inductor.aoti_load_package(str(self.path))
+        try:
+            package = torch._inductor.aoti_load_package(str(self.path))
+        except Exception as error:  # a damaged file, or one a torch of another build cannot read
+            raise RuntimeError(
+                f"cannot load the built skirmish step {self.path} ({error}); delete it to build it again"
+            ) from error
         # The loader's entry takes and returns flat lists; the package's Python wrapper parses its
         # call spec and flattens the inputs on every call (100-350 us a step at B = 1 here).
         loader = getattr(package, "loader", None)

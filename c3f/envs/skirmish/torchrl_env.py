@@ -88,6 +88,8 @@ class SkirmishEnv(EnvBase):
         batch_size = torch.Size(batch_size or ())
         if len(batch_size) > 1:
             raise ValueError(f"batch_size={list(batch_size)}; expected [] or [B] (one batch dimension)")
+        if not (isinstance(compile_core, bool) or compile_core == "aot"):
+            raise ValueError(f"compile_core={compile_core!r}; expected a bool or 'aot'")
         super().__init__(device=device, batch_size=batch_size)
         if isinstance(scenario, str):
             scenario = SkirmishScenario.from_name(scenario)
