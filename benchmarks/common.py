@@ -8,17 +8,12 @@ import statistics
 
 import torch
 
+from c3f._machine import cpuinfo_field
+
 
 def cpu_name() -> str:
     """The CPU model, from /proc/cpuinfo where there is one."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    return cpuinfo_field("model name") or platform.processor() or "unknown CPU"
 
 
 def machine_description() -> str:

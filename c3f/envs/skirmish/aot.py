@@ -38,6 +38,7 @@ import torch
 from torch._inductor.cpu_vec_isa import pick_vec_isa
 from torch._inductor.utils import parallel_num_threads
 
+from c3f._machine import cpuinfo_field
 from c3f.envs.skirmish.units import UNIT_TYPES
 
 if TYPE_CHECKING:
@@ -65,14 +66,7 @@ def state_names(core: SkirmishCore) -> list[str]:
 def _cpu_flags() -> str:
     """The CPU's feature flags (Linux), else the processor's name: ``-march=native`` code for one
     CPU may use instructions another CPU of the same vector ISA lacks."""
-    try:
-        with open("/proc/cpuinfo") as info:
-            for line in info:
-                if line.startswith("flags"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
+    return cpuinfo_field("flags") or platform.processor()
 
 
 def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) -> Path:
