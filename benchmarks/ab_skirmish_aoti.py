@@ -13,14 +13,16 @@ library's flat entry. Arms, on the same scenario, in interleaved rounds (each ar
   of any wrapper of this build);
 - ``TorchRL floor``: ``step_and_maybe_reset`` of an env with ``SkirmishEnv``'s specs whose
   ``_step`` only hands back a copy of one fixed output (no battle, never done): what TorchRL's
-  own step path and the policy cost, a lower bound of any env a collector drives with these specs.
+  own step path and the policy cost: a lower bound of an ``EnvBase`` env with these specs stepped
+  through ``step_and_maybe_reset`` (a collector's own work excluded).
 
 Every step arm includes a cheap valid policy (each unit's highest available action: attack an
 enemy in range, else move west; no-op when dead: the graph has no data-dependent branch, so its
-cost does not depend on the actions) and the resets of finished battles. After the rounds, a
-cProfile of the ``core, torch.compile`` arm gives the time of that core's own generated call
-(``inductor_entry_cpp``), the counterpart of the last arm. First, the two cores are checked equal
-over ``--check-steps`` steps (every tensor, bit for bit), or the benchmark stops.
+cost does not depend on the actions) and the resets of finished battles (the floor has none).
+After the rounds, a cProfile of the ``core, torch.compile`` arm gives the time of that core's own
+generated call (``inductor_entry_cpp``), the counterpart of the ``aot generated code`` arm.
+First, the two cores are checked equal over ``--check-steps`` steps (every tensor, bit for bit),
+or the benchmark stops.
 
 The build takes minutes once per setting and batch size (kept in ``c3f.envs.skirmish.aot.cache_dir()``;
 ``--build-only`` builds and exits, so the build can run beside other work and the timing on a

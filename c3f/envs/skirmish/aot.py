@@ -14,7 +14,7 @@ build bakes in: the sources of this package, the core's class, the torch version
 built for (architecture, vector instruction set, the CPU's feature flags: inductor builds with
 ``-march=native``), the number of threads of its parallel loops, the inductor options, the unit
 stats, the scenario (its Python numbers become constants of the graph), the slot counts, the batch
-size and the device. A build holds a lock on a file beside the package (POSIX ``flock``), so
+size and the device. A build holds a lock on a file beside the package (``flock(2)``), so
 processes that miss the same package wait for one build instead of each building it; it is written
 to a temporary file and renamed, so no process loads half a file (where ``flock`` is missing or
 refused, that is the only guard).
