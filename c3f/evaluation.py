@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["bootstrap_ci", "iqm", "normalised_score"]
+__all__ = ["bootstrap_ci", "interval_text", "iqm", "normalised_score"]
 
 
 def _finite_array(value: Any, name: str) -> np.ndarray:
@@ -147,6 +147,16 @@ def bootstrap_ci(
     if array.ndim == 1:
         return float(mean), float(low), float(high)
     return mean, low, high
+
+
+def interval_text(mean: float, low: float, high: float) -> str:
+    """``"mean [low, high]"`` with two decimals, as the recipes' tables print a :func:`bootstrap_ci`.
+
+    Examples:
+        >>> interval_text(*bootstrap_ci([0.0, 1.0], n_resamples=2000))
+        '0.50 [0.00, 1.00]'
+    """
+    return f"{mean:.2f} [{low:.2f}, {high:.2f}]"
 
 
 def iqm(values: Any) -> float:

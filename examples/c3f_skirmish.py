@@ -106,7 +106,7 @@ from c3f.envs import task_sequence  # noqa: E402
 from c3f.envs.skirmish.core import action_name  # noqa: E402
 from c3f.envs.skirmish.policies import scripted_references  # noqa: E402
 from c3f.envs.skirmish.tasks import SEQUENCES  # noqa: E402
-from c3f.evaluation import bootstrap_ci  # noqa: E402
+from c3f.evaluation import bootstrap_ci, interval_text  # noqa: E402
 from c3f.grid import exit_cleanly_on_stop, run_grid  # noqa: E402
 from c3f.meta import MetaLearner, MetaRates, greedy_episodes  # noqa: E402
 from c3f.meta.learner import META_TARGETS, saved_evaluations  # noqa: E402
@@ -643,11 +643,6 @@ def learning_check(cfg: Config, runs: dict) -> tuple[str, list[dict]]:
     return setting, rows
 
 
-def _ci(values) -> str:
-    mean, lo, hi = values
-    return f"{mean:.2f} [{lo:.2f}, {hi:.2f}]"
-
-
 def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
     setting, check = learning_check(cfg, runs)
     seeds = seed_list(cfg)
@@ -670,7 +665,7 @@ def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
     ]
     for row in check:
         lines.append(
-            f"| {row['method']} | {row['untrained']:.2f} | {_ci(row['final'])} | {_ci(row['gain'])} | "
+            f"| {row['method']} | {row['untrained']:.2f} | {interval_text(*row['final'])} | {interval_text(*row['gain'])} | "
             f"{VERDICTS[row['learned']]} |"
         )
     ref = refs[setting]
@@ -708,7 +703,7 @@ def write_table(cfg: Config, runs: dict, refs: dict, outdir: Path) -> str:
                 before = np.mean([a["pretrain_frames"] for a in arms])
                 during = np.mean([a["evals"][-1]["frames"] for a in arms])
                 lines.append(
-                    f"| {sequence} | {label} | {before:.0f} | {during:.0f} | {_ci(win)} | {_ci(hp)} |"
+                    f"| {sequence} | {label} | {before:.0f} | {during:.0f} | {interval_text(*win)} | {interval_text(*hp)} |"
                 )
     text = "\n".join(lines) + "\n"
     (outdir / "table.md").write_text(text)

@@ -30,7 +30,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from c3f.evaluation import bootstrap_ci
+from c3f.evaluation import bootstrap_ci, interval_text
 
 #: (sequence, method, seed) -> {episode: (win, ally_hp_loss)}
 Curves = dict[tuple[str, str, int], dict[int, tuple[float, float]]]
@@ -91,8 +91,7 @@ def run_statistics(curve: dict[int, tuple[float, float]]) -> dict[str, float]:
 
 
 def _ci(values: list[float]) -> str:
-    mean, low, high = bootstrap_ci(values)
-    return f"{mean:.2f} [{low:.2f}, {high:.2f}]"
+    return interval_text(*bootstrap_ci(values))
 
 
 def summary_table(curves: Curves, method: str = "C3F", baseline: str = "DCG") -> str:

@@ -92,6 +92,13 @@ class _CoreThatReplacesAPythonValue(SkirmishCore):
         return out
 
 
+class _CoreThatDeletesAPythonValue(SkirmishCore):
+    def _advance(self, actions):
+        out = super()._advance(actions)
+        del self._generators  # the core after a built step would still have them
+        return out
+
+
 def test_a_step_that_a_build_could_not_write_back_is_refused_before_building():
     def trace(kind):  # the exported function, run eagerly (what export traces, without a build)
         core = kind(SCENARIO, batch_size=BATCH, seed=1)
@@ -105,6 +112,8 @@ def test_a_step_that_a_build_could_not_write_back_is_refused_before_building():
         trace(_CoreThatAddsATensor)
     with pytest.raises(RuntimeError, match=r"changed the core's Python attributes \['scenario'\]"):
         trace(_CoreThatReplacesAPythonValue)
+    with pytest.raises(RuntimeError, match=r"changed the core's Python attributes \['_generators'\]"):
+        trace(_CoreThatDeletesAPythonValue)
 
 
 def test_the_default_cache_folder_follows_the_environment(monkeypatch, tmp_path):

@@ -101,6 +101,9 @@ def package_path(core: SkirmishCore, options: dict, folder: Path | None = None) 
     return (cache_dir() if folder is None else folder) / name
 
 
+_GONE = object()  # what a Python attribute the step deleted reads as
+
+
 class _FunctionalStep(torch.nn.Module):
     """``SkirmishCore._advance`` as a function of the actions and the core's tensors, for export."""
 
@@ -113,19 +116,21 @@ class _FunctionalStep(torch.nn.Module):
     def forward(self, actions: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
         for k, v in zip(self.names, state, strict=True):
             setattr(self.shell, k, v)
-        others = {k: v for k, v in vars(self.shell).items() if not isinstance(v, torch.Tensor)}
+        python = {k: v for k, v in vars(self.shell).items() if not isinstance(v, torch.Tensor)}
         out = type(self.shell)._advance(self.shell, actions)
         # Only the tensors in self.names are written back after a call: a step that made a new
         # tensor attribute, or changed a Python one (a number would be baked in), would be lost.
-        if state_names(self.shell) != self.names:
+        after = vars(self.shell)
+        added = sorted(set(state_names(self.shell)) ^ set(self.names))
+        if added:
             raise RuntimeError(
-                f"the step changed the core's tensor attributes ({sorted(set(state_names(self.shell)) ^ set(self.names))}); "
+                f"the step changed the core's tensor attributes ({added}); "
                 "expected the same tensors before and after: the built step could not write them back"
             )
-        changed = [k for k, v in vars(self.shell).items() if k in others and others[k] is not v]
-        if changed or not others.keys() <= vars(self.shell).keys():
+        changed = sorted(k for k, v in python.items() if after.get(k, _GONE) is not v)
+        if changed:
             raise RuntimeError(
-                f"the step changed the core's Python attributes {changed or sorted(others.keys() - vars(self.shell).keys())}; "
+                f"the step changed the core's Python attributes {changed}; "
                 "expected only tensors to change (a built step bakes Python values in as constants)"
             )
         return tuple(out[k] for k in OUTPUTS) + tuple(getattr(self.shell, k) for k in self.names)
